@@ -1,0 +1,181 @@
+"""Cost of robust training: one training epoch per regime, same data and model, one run; JSON out.
+
+python -m benchmarks.robust_training [--model lstm|agentformer_small] [--steps 10] [--num-train 256]
+
+Each regime (benign, adversarial with K = --steps PGD steps of AdvDO Opt-init, augment) builds its module
+from the same Hydra config as `train.py` (same seed, so the same initial weights) and runs one epoch of
+`training_step` + backward + Adam step over the same generator batches (a warm-up batch first). Target:
+adversarial <= (2K + 3) / 3 benign epochs (an attack step is one forward plus an input-only backward, ~2
+forward costs; a training step one forward plus a full backward, ~3).
+
+Breakdown (first batch, mean of 3): `train_step_ms`; `attack_fixed_ms` (the attack with 0 steps:
+reconstruction + scoring the input and the final iterate); `attack_step_ms` (each PGD step); and
+`predictor_fwd_input_bwd_ms`, the predictor's own forward + input-only backward in eval mode with frozen
+parameters (the floor of an attack step). The target assumes that floor is 2/3 of a training step.
+
+Augmentation, on the fly vs precomputed per epoch: `augment_on_the_fly_s` is the augmenter alone over
+the epoch's batches (as the regime runs it), `augment_precompute_s` the augmenter over the same scenes
+in chunks of --precompute-chunk scenes (what a per-epoch precompute would cost, before storing it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import lightning as L
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.utils import instantiate
+from torch.utils.data import DataLoader
+
+from advdo.attacks import attack_mode
+from data.datamodule import datamodule_from_config
+from train import build_module
+from trainers.regimes import AUGMENT, build_regime, derive_seed, with_steps
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+def config(overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name="train", overrides=overrides)
+
+
+def epoch_seconds(cfg, batches: list, regime: str, steps: int) -> float:
+    """One training epoch (training_step + backward + optimizer step) over `batches`."""
+    extra = [f"regime.attack_steps={steps}"] if regime == "adversarial" else []
+    rcfg = config([*cfg, f"regime={regime}", *extra])
+    L.seed_everything(0)
+    module = build_module(rcfg, None)
+    module.train()
+    optimizer = torch.optim.Adam(module.predictor.parameters(), lr=1e-3)
+
+    def step(i: int, batch) -> None:
+        optimizer.zero_grad(set_to_none=True)
+        module.training_step(batch, i).backward()
+        optimizer.step()
+
+    step(0, batches[0])  # warm-up
+    start = time.perf_counter()
+    for i, batch in enumerate(batches):
+        step(i, batch)
+    return time.perf_counter() - start
+
+
+def mean_ms(fn, repeats: int = 3) -> float:
+    fn()
+    start = time.perf_counter()
+    for _ in range(repeats):
+        fn()
+    return 1e3 * (time.perf_counter() - start) / repeats
+
+
+def breakdown(cfg, batch, steps: int) -> dict[str, float]:
+    """Per-batch costs of a training step, the attack's fixed part, a PGD step and the predictor alone."""
+    L.seed_everything(0)
+    module = build_module(cfg, None)
+    predictor = module.predictor.train()
+    optimizer = torch.optim.Adam(predictor.parameters(), lr=1e-3)
+
+    def train_step() -> None:
+        optimizer.zero_grad(set_to_none=True)
+        predictor.loss(batch)["loss"].backward()
+        optimizer.step()
+
+    attack = instantiate(cfg.attack, _convert_="all")
+    fixed = mean_ms(lambda: with_steps(attack, 0, "steps")(predictor, batch))
+    full = mean_ms(lambda: with_steps(attack, steps, "steps")(predictor, batch))
+    hist = batch.hist.clone().requires_grad_(True)
+
+    def fwd_input_bwd() -> None:
+        out = predictor(batch.replace(hist=hist), num_samples=module.num_samples).samples
+        torch.autograd.grad(out.sum(), hist)
+
+    with attack_mode(predictor, 0):
+        floor = mean_ms(fwd_input_bwd)
+    return {
+        "train_step_ms": mean_ms(train_step),
+        "attack_fixed_ms": fixed,
+        "attack_step_ms": (full - fixed) / max(steps, 1),
+        "predictor_fwd_input_bwd_ms": floor,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default="lstm")
+    parser.add_argument("--steps", type=int, default=10, help="K, PGD steps of the training attack")
+    parser.add_argument("--num-train", type=int, default=256, help="generator scenes in the epoch")
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--precompute-chunk", type=int, default=512)
+    parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    args = parser.parse_args()
+
+    base = [
+        f"model={args.model}",
+        f"data.num_train={args.num_train}",
+        f"data.batch_size={args.batch}",
+        "regime.val_attacks=[]",
+    ]
+    cfg = config(base)
+    dm = datamodule_from_config(cfg.data, cfg.paths.cache_dir)
+    ds = dm.dataset("train")
+    batches = list(DataLoader(ds, batch_size=args.batch, shuffle=False, collate_fn=ds.collate))
+    regimes = ("benign", "adversarial", "augment")
+    seconds = {regime: epoch_seconds(base, batches, regime, args.steps) for regime in regimes}
+
+    regime = build_regime(config([*base, "regime=augment"]), None)
+
+    def augment_all(chunks: list) -> float:
+        start = time.perf_counter()
+        for i, batch in enumerate(chunks):
+            g = torch.Generator().manual_seed(derive_seed(0, AUGMENT, i))
+            regime.augmenter(batch, regime.aug_prob, g)
+        return time.perf_counter() - start
+
+    on_the_fly = augment_all(batches)
+    precompute = augment_all(
+        list(DataLoader(ds, batch_size=args.precompute_chunk, shuffle=False, collate_fn=ds.collate))
+    )
+
+    costs = breakdown(cfg, batches[0], args.steps)
+    k = args.steps
+    target = (2 * k + 3) / 3
+    ratio = seconds["adversarial"] / seconds["benign"]
+    result = {
+        "benchmark": "robust_training_epoch",
+        "model": args.model,
+        "parameters": sum(p.numel() for p in build_module(cfg, None).predictor.parameters()),
+        "scenes": len(ds),
+        "batch_scenes": args.batch,
+        "batches": len(batches),
+        "attack": "advdo_opt_init",
+        "attack_steps": k,
+        "device": f"cpu ({platform.machine()})",
+        "torch_threads": torch.get_num_threads(),
+        "benign_epoch_s": seconds["benign"],
+        "adversarial_epoch_s": seconds["adversarial"],
+        "augment_epoch_s": seconds["augment"],
+        "adversarial_over_benign": ratio,
+        "target_adversarial_over_benign": target,
+        "meets_target": ratio <= target,
+        "augment_over_benign": seconds["augment"] / seconds["benign"],
+        **costs,
+        "attack_step_over_train_step": costs["attack_step_ms"] / costs["train_step_ms"],
+        "predictor_floor_over_train_step": costs["predictor_fwd_input_bwd_ms"] / costs["train_step_ms"],
+        "augment_on_the_fly_s": on_the_fly,
+        "augment_precompute_s": precompute,
+        "precompute_chunk_scenes": args.precompute_chunk,
+    }
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out is not None:
+        args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

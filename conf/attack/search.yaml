@@ -1,0 +1,15 @@
+# Zhang et al. 2022 search with dataset-statistics bounds (speed, lon/lat acceleration and jerk).
+# attack.stats: JSON written by advdo.bounds.DatasetBounds.load_or_compute on the training split.
+_target_: advdo.attacks.Search
+bounds: stats
+stats: ???
+steps: 30
+step_size: 0.05      # m per sign step
+max_offset: 1.0      # m per observed point
+shrink: 0.01         # shrink the perturbation in 1 % steps until the bounds hold
+target: all
+kind: ade
+agent: closest
+min_speed: 1.0
+num_samples: ${data.num_samples}
+seed: 0

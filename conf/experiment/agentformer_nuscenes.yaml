@@ -1,0 +1,21 @@
+# @package _global_
+# AgentFormer (small CPU preset) on nuScenes with maps; the shared data has no test folder, so the val
+# split is also the test split.  python train.py experiment=agentformer_nuscenes
+# Full size: model=agentformer (a GPU job). Learning rate retuned for 32 scenes per step (the original:
+# 1e-4, one scene per step, StepLR(10, 0.5) over 100 epochs).
+defaults:
+  - override /data: nuscenes
+  - override /model: agentformer_small
+
+data:
+  test_split: val
+  use_maps: true
+optim:
+  lr: 1.0e-3
+  scheduler:
+    step_size: 3
+    gamma: 0.5
+trainer:
+  max_epochs: 8
+  gradient_clip_val: 1.0
+tags: [agentformer, nuscenes, map]

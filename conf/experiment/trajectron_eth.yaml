@@ -1,0 +1,20 @@
+# @package _global_
+# Trajectron++ on one ETH/UCY fold (pedestrians, single integrator, attention radius 3 m), best-of-20.
+# The original: Adam lr 1e-3, decay 0.9999 per iteration, clip 1.0, batch 256, 100 epochs.
+# python train.py experiment=trajectron_eth data.fold=zara1
+defaults:
+  - override /data: eth_ucy
+  - override /model: trajectron
+  - override /optim: exponential
+
+model:
+  node_types: [PEDESTRIAN]
+  use_map: false
+  attention_radius:
+    PEDESTRIAN: {PEDESTRIAN: 3.0}
+optim:
+  lr: 1.0e-3
+trainer:
+  max_epochs: 100
+  gradient_clip_val: 1.0
+tags: [trajectron, eth_ucy]

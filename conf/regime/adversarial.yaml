@@ -1,0 +1,12 @@
+# Adversarial training: each (attacked) training batch is replaced by the `attack` group's adversarial
+# batch before the loss. attack=advdo_opt_init: Rob-ours; attack=search: Rob-search.
+_target_: trainers.regimes.Adversarial
+# PGD steps of the training attack (overrides attack.steps; null: the attack's own, 30)
+attack_steps: 10
+# loss = (1 - clean_weight) * loss(adversarial batch) + clean_weight * loss(clean batch)
+clean_weight: 0.0
+# share of training batches attacked (a seeded draw per batch, independent of the data order)
+adv_fraction: 1.0
+val_attacks: [advdo_opt_init, search]
+val_attack_steps: 5
+val_batches: 8

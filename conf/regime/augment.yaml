@@ -1,0 +1,25 @@
+# AdvDO as a model-free data generator: histories moved forward / backward / left / right (see
+# advdo/augment.py); each eligible agent (a fully observed vehicle) is augmented with probability aug_prob.
+_target_: trainers.regimes.Augment
+aug_prob: 0.5
+augmenter:
+  _target_: advdo.augment.DirectionalAugment
+  steps: 10            # sign steps on the dense controls
+  gamma: 0.3           # l_col weight (the paper's gamma)
+  dyn_weight: 1.0      # l_dyn weight (AdvDO's soft state bounds)
+  acc_step: 0.1        # m/s^2 per sign step
+  curvature_step: 0.01 # 1/m per sign step
+  mode: opt_end        # current state fixed: the history still leads into the true future
+  factor: 5
+  recon_steps: 5
+  recon_lr: 0.02
+  bounds:
+    acc_min: -4.0
+    acc_max: 2.0
+    curvature_max: 0.2
+    speed_max: 15.0
+    curvature_rate_max: 0.05
+    lateral_acc_max: 3.0
+val_attacks: [advdo_opt_init, search]
+val_attack_steps: 5
+val_batches: 8

@@ -1,0 +1,47 @@
+# @package _global_
+# python train.py [group=option ...] [key=value ...]; see README.md for every group and option.
+defaults:
+  - _self_
+  - data: synthetic
+  - model: lstm
+  - optim: adam
+  # training regime: benign | adversarial (with the attack below) | augment; see docs/robust_training.md
+  - regime: benign
+  # the training attack of regime=adversarial: advdo_opt_init (Rob-ours) | search (Rob-search)
+  - attack: advdo_opt_init
+  - trainer: default
+  - callbacks: default
+  - logger: tensorboard
+  - paths: default
+  - experiment: null
+  - hparams_search: null
+  - debug: null
+
+task_name: train
+tags: []
+# row name of this run in tables (benchmarks/table_c.py); the experiments set it
+label: null
+seed: 0
+# fit on the train split (false: only test, e.g. a parameter-free model or a given ckpt_path)
+train: true
+# test on the test split after fitting (with the best checkpoint when one exists)
+test: true
+# resume a run (train=true) or evaluate a checkpoint (train=false): <run dir>/checkpoints/last.ckpt
+ckpt_path: null
+# the value train.py returns, for sweeps (a key of metrics.json)
+optimized_metric: val/minADE_5
+# after testing: the test split under these conf/attack attacks (robustness.md / .json in the run dir,
+# table printed); robustness.attacks=[] skips it. steps: PGD steps (null: each attack's own, 30)
+robustness:
+  attacks: [none, search, advdo_opt_init]
+  steps: null
+  max_batches: null
+
+hydra:
+  run:
+    dir: outputs/${task_name}/runs/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: outputs/${task_name}/multiruns/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

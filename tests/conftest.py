@@ -1,0 +1,44 @@
+"""Shared fixtures. Real-data tests use `data_root`: skipped without ADVDO_DATA_ROOT, failed when
+ADVDO_REQUIRE_DATA=1 and the data is missing."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _real_data_root() -> Path | None:
+    root = os.environ.get("ADVDO_DATA_ROOT")
+    if root and (Path(root) / "nuscenes_pred").is_dir() and (Path(root) / "eth_ucy").is_dir():
+        return Path(root)
+    return None
+
+
+@pytest.fixture(scope="session")
+def data_root() -> Path:
+    root = _real_data_root()
+    if root is None:
+        message = (
+            f"real data not found: ADVDO_DATA_ROOT={os.environ.get('ADVDO_DATA_ROOT')!r} must hold "
+            f"nuscenes_pred/ and eth_ucy/"
+        )
+        if os.environ.get("ADVDO_REQUIRE_DATA") == "1":
+            pytest.fail(message + " (ADVDO_REQUIRE_DATA=1)")
+        pytest.skip(message)
+    return root
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(autouse=True)
+def _seed_and_threads():
+    torch.manual_seed(0)
+    yield

@@ -1,0 +1,78 @@
+import math
+
+import pytest
+import torch
+
+from data.batch import RasterMap
+from tests.factories import make_batch
+
+
+def _stripe_map(batch_size: int = 1) -> RasterMap:
+    """Drivable only for 0 <= y < 10 m (columns 0..29 at 3 px/m, corner at the origin), x in [0, 100) m."""
+    image = torch.zeros(batch_size, 3, 300, 300, dtype=torch.uint8)
+    image[:, 0, :, :30] = 255
+    return RasterMap(
+        image=image,
+        corner=torch.zeros(batch_size, 2),
+        size=torch.tensor([[300, 300]] * batch_size),
+        scale=3.0,
+    )
+
+
+def test_validate_accepts_factory_batch_and_rejects_bad_shapes():
+    batch = make_batch()
+    batch.validate()
+    with pytest.raises(ValueError, match="heading"):
+        batch.replace(heading=batch.heading[:, :, :2]).validate()
+    with pytest.raises(ValueError, match="pred_mask marks padding"):
+        batch.replace(pred_mask=torch.ones_like(batch.pred_mask)).validate()
+
+
+def test_replace_returns_new_batch_and_leaves_original():
+    batch = make_batch()
+    before = batch.hist.clone()
+    new = batch.replace(hist=batch.hist + 1.0)
+    assert torch.equal(batch.hist, before)
+    assert torch.allclose(new.hist, before + 1.0)
+    assert new.fut is batch.fut
+
+
+def test_index_selects_scenes_consistently():
+    batch = make_batch(batch_size=4)
+    sub = batch.index([3, 1])
+    assert sub.scene_name == ["toy-3", "toy-1"]
+    assert torch.equal(sub.hist[0], batch.hist[3])
+    assert torch.equal(sub.maps.image[1], batch.maps.image[1])
+    masked = batch.index(torch.tensor([True, False, True, False]))
+    assert masked.scene_name == ["toy-0", "toy-2"]
+
+
+def test_is_drivable_uses_nearest_pixel_and_outside_is_off_road():
+    maps = _stripe_map()
+    points = torch.tensor([[[5.0, 5.0], [5.0, 9.8], [5.0, 10.2], [-1.0, 5.0], [99.0, 5.0], [120.0, 5.0]]])
+    # y = 9.8 m -> column round(29.4) = 29 (drivable); y = 10.2 -> column 31 (not); x < 0 or >= 100 m outside
+    assert maps.is_drivable(points).tolist() == [[True, True, False, False, True, False]]
+
+
+def test_patches_are_rotated_to_heading_and_differentiable():
+    maps = _stripe_map()
+    center = torch.tensor([[[50.0, 5.0]]], requires_grad=True)
+    # heading +y: forward runs across the stripe, which ends 5 m ahead
+    heading = torch.tensor([[math.pi / 2]], requires_grad=True)
+    patch = maps.patches(center, heading, size_px=100, resolution=3.0, behind_px=10)
+    assert patch.shape == (1, 1, 3, 100, 100)
+    drivable = patch[0, 0, 0]
+    assert drivable[10 + 3 * 3, 50] > 0.99  # 3 m ahead: inside
+    assert drivable[10 + 3 * 8, 50] < 0.01  # 8 m ahead: outside
+    # heading +x: forward along the stripe, lateral +-16.7 m crosses its edges at +5 m / -5 m
+    along = maps.patches(center, torch.zeros(1, 1), size_px=100)[0, 0, 0]
+    assert along[60, 50 + 3 * 3] > 0.99 and along[60, 50 + 3 * 7] < 0.01 and along[60, 50 - 3 * 7] < 0.01
+    patch[0, 0, 0].sum().backward()
+    assert torch.isfinite(center.grad).all() and center.grad.abs().sum() > 0
+    assert torch.isfinite(heading.grad).all() and heading.grad.abs().sum() > 0
+
+
+def test_to_moves_every_tensor():
+    batch = make_batch().to("cpu")
+    assert batch.maps.image.device.type == "cpu"
+    assert batch.hist.device.type == "cpu"

@@ -1,0 +1,227 @@
+"""eval.py end to end (generator and nuScenes), and the robustness tables matching robustness.json."""
+
+import json
+
+import pytest
+import torch
+from hydra.utils import instantiate
+
+from advdo.attacks import NoAttack
+from eval import attack_file, evaluate, scored_loader
+from tests.helpers import compose_config
+from train import train
+from trainers.metrics import TrajectoryMetrics
+from trainers.module import load_predictor
+from trainers.robustness import format_table, format_value
+
+TINY = ["data.num_train=48", "data.num_test=24", "data.eval_batch_size=12", "eval.figures=1"]
+FIVE = "attacks=[none,search,search_star,opt_end,opt_init]"
+KEYS = {
+    "minADE_5",
+    "minFDE_5",
+    "MR_5",
+    "MR_steps_5",
+    "ORR_5",
+    "ORR_steps_5",
+    "motion/minADE_5",
+    "motion/minFDE_5",
+    "motion/MR_5",
+    "motion/ORR_5",
+    "interaction/minADE_5",
+    "interaction/minFDE_5",
+    "interaction/MR_5",
+    "interaction/ORR_5",
+    "benign/minADE_5",
+    "all_scenes/minADE_5",
+    "minADE_5_change",
+    "VR",
+    "VR_curvature",
+    "VR_acceleration",
+    "VR_unattacked",
+    "deviation_mean",
+    "deviation_max",
+    "similarity/dtw",
+    "similarity/frechet",
+    "similarity/pcm",
+    "similarity/area",
+    "similarity/curve_length",
+    "scenes",
+    "attacked",
+    "changed",
+    "skipped/too_few_scored",
+    "skipped/no_eligible_agent",
+}
+
+
+def clean_metrics(predictor, cfg, max_batches, attacked_only, seed=0):
+    """The benign metrics computed directly: batch i sampled under manual_seed(seed + i) (documented)."""
+    metrics = TrajectoryMetrics(cfg.data.num_samples)
+    for i, batch in enumerate(scored_loader(cfg)):
+        if max_batches is not None and i >= max_batches:
+            break
+        torch.manual_seed(seed + i)
+        with torch.no_grad():
+            samples = predictor.eval()(batch, num_samples=cfg.data.num_samples).samples
+        mask = None
+        if attacked_only:
+            mask = NoAttack()(predictor, batch).attacked[:, None].expand(-1, batch.num_agents)
+        metrics.update(samples, batch, mask)
+    return {k: float(v) for k, v in metrics.compute().items()}
+
+
+def markdown_tables(text):
+    """{(attack, column): cell} of every table in robustness.md."""
+    cells, header = {}, None
+    for line in text.splitlines():
+        if not line.startswith("|"):
+            header = None
+            continue
+        row = [c.strip() for c in line.strip("|").split("|")]
+        if header is None:
+            header = row
+        elif not set(row[0]) <= set("-:"):
+            cells.update({(row[0], col): cell for col, cell in zip(header[1:], row[1:], strict=True)})
+    return cells
+
+
+def assert_markdown_matches(text, results):
+    cells = markdown_tables(text)
+    assert cells, "no tables in robustness.md"
+    for (attack, key), cell in cells.items():
+        value = results[attack][key]
+        if cell.endswith("%"):
+            assert float(cell.rstrip(" %")) / 100 == pytest.approx(value, abs=5.1e-4), (attack, key)
+        else:
+            assert float(cell) == pytest.approx(value, abs=5.1e-4), (attack, key)
+    for column in ("minADE_5", "MR_5", "ORR_5", "VR", "motion/minADE_5", "interaction/minADE_5"):
+        assert all((attack, column) in cells for attack in results), column
+
+
+def test_attack_names():
+    assert attack_file("opt_init") == "advdo_opt_init"
+    assert attack_file("advdo_opt_end") == "advdo_opt_end"
+    with pytest.raises(ValueError, match=r"unknown attack 'pgd'.*opt_init.*advdo_sequential"):
+        attack_file("pgd")
+
+
+def test_format_table_percent_and_missing():
+    results = {"a": {"minADE_5": 1.23456, "MR_5": 0.25}, "b": {"minADE_5": 2.0}}
+    table = format_table(results, ("minADE_{K}", "MR_{K}", "ORR_{K}"))
+    assert table.splitlines()[0] == "| attack | minADE_5 | MR_5 |"
+    assert "| a | 1.235 | 25.0 % |" in table and "| b | 2.000 | - |" in table
+    assert format_value("skipped/too_few_scored", 3.0) == "3"
+
+
+def test_constant_velocity_on_generator(tmp_path):
+    cfg = compose_config("eval", [*TINY, FIVE, "eval.max_batches=2"], output_dir=tmp_path)
+    results = evaluate(cfg)
+    saved = json.loads((tmp_path / "robustness.json").read_text())
+    assert all(saved[name] == pytest.approx(results[name]) for name in results)
+    assert list(saved) == ["none", "search", "search_star", "opt_end", "opt_init"]
+    for name, metrics in saved.items():
+        assert KEYS <= set(metrics), (name, KEYS - set(metrics))
+        skipped = metrics["skipped/too_few_scored"] + metrics["skipped/no_eligible_agent"]
+        assert metrics["attacked"] + skipped == metrics["scenes"]
+        assert (tmp_path / "figures" / f"{name}_0.png").stat().st_size > 10_000
+        assert metrics["benign/minADE_5"] == pytest.approx(saved["none"]["minADE_5"])
+    assert_markdown_matches((tmp_path / "robustness.md").read_text(), saved)
+    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+
+    predictor = instantiate(cfg.model)
+    none = saved["none"]
+    assert none["minADE_5"] == pytest.approx(clean_metrics(predictor, cfg, 2, attacked_only=True)["minADE_5"])
+    whole = clean_metrics(predictor, cfg, 2, attacked_only=False)
+    for key in ("minADE_5", "minFDE_5", "MR_5", "ORR_5"):
+        assert none[f"all_scenes/{key}"] == pytest.approx(whole[key], abs=1e-6)
+    assert none["changed"] == 0 and none["deviation_max"] == 0
+    assert none["VR"] == none["VR_unattacked"]
+    opt_init = saved["opt_init"]
+    assert opt_init["minADE_5"] > none["minADE_5"] and opt_init["motion/minADE_5"] > none["motion/minADE_5"]
+    # constant velocity has no interaction: the other agents' predictions cannot change
+    assert opt_init["interaction/minADE_5"] == pytest.approx(none["interaction/minADE_5"])
+    # AdvDO histories are bounded dense rollouts: never less feasible than the originals
+    for name in ("opt_init", "opt_end"):
+        assert saved[name]["VR"] <= saved[name]["VR_unattacked"]
+        assert saved[name]["changed"] > 0
+
+
+def test_lstm_checkpoint_and_consecutive_frames(tmp_path):
+    train_cfg = compose_config(
+        "train",
+        [
+            "model=lstm",
+            "model.hidden=16",
+            "trainer.max_epochs=1",
+            "data.num_train=32",
+            "data.num_val=8",
+            "data.num_test=8",
+            "data.batch_size=16",
+            "logger=none",
+            "test=false",
+        ],
+        output_dir=tmp_path / "train",
+    )
+    train(train_cfg)
+    ckpt = tmp_path / "train" / "checkpoints" / "last.ckpt"
+    overrides = [
+        *TINY,
+        f"ckpt_path={ckpt}",
+        "attacks=[none,opt_init,sequential]",
+        "eval.max_batches=1",
+        "+attack_overrides.sequential.steps=5",
+        "logger=none",
+    ]
+    cfg = compose_config("eval", overrides, output_dir=tmp_path / "eval")
+    results = evaluate(cfg)
+    predictor, _ = load_predictor(ckpt)
+    clean = clean_metrics(predictor, cfg, 1, attacked_only=True)
+    assert results["none"]["minADE_5"] == pytest.approx(clean["minADE_5"], rel=1e-6)
+    assert results["opt_init"]["minADE_5"] > results["none"]["minADE_5"]
+    seq = results["sequential"]
+    assert seq["minADE_5"] > seq["benign/minADE_5"]
+    assert seq["agents"] == seq["motion/agents"] + seq["interaction/agents"]
+    assert seq["motion/agents"] == 6 * seq["attacked"]  # one adversarial agent scored in each of 6 windows
+    assert (tmp_path / "eval" / "figures" / "sequential_0.png").is_file()
+    assert_markdown_matches((tmp_path / "eval" / "robustness.md").read_text(), results)
+
+    bad = compose_config("eval", [*overrides, "data.fut_len=6"], output_dir=tmp_path / "bad")
+    with pytest.raises(ValueError, match=r"trained with fut_len=12, but data.fut_len=6"):
+        evaluate(bad)
+    bad = compose_config("eval", [*TINY, "attacks=[none,pgd]"], output_dir=tmp_path / "bad")
+    with pytest.raises(ValueError, match="unknown attack 'pgd'"):
+        evaluate(bad)
+
+
+def test_single_attack_from_the_attack_group(tmp_path):
+    cfg = compose_config(
+        "eval",
+        [*TINY, "attack=advdo_opt_end", "attack.steps=3", "eval.max_batches=1", "logger=none"],
+        output_dir=tmp_path,
+    )
+    results = evaluate(cfg)
+    assert list(results) == ["attack"]  # named after the file when run by Hydra (runtime choices)
+    assert "steps: 3" in (tmp_path / "attacks.yaml").read_text()
+
+
+@pytest.mark.real_data
+def test_nuscenes_val_constant_velocity(data_root, cache_dir, tmp_path):
+    overrides = [
+        "data=nuscenes",
+        f"data.root={data_root}",
+        "data.test_split=val",
+        "model=constant_velocity",
+        "attacks=[none,search_star,opt_init]",
+        "eval.max_batches=2",
+        "eval.figures=1",
+        "logger=none",
+    ]
+    cfg = compose_config("eval", overrides, output_dir=tmp_path)
+    cfg.paths.cache_dir = str(cache_dir)
+    results = evaluate(cfg)
+    none, opt_init = results["none"], results["opt_init"]
+    assert none["scenes"] == 64 and none["attacked"] > 0
+    assert none["skipped/too_few_scored"] > 0  # nuScenes frames with a single scored agent are counted
+    assert opt_init["minADE_5"] > 1.2 * none["minADE_5"]
+    assert opt_init["VR"] <= opt_init["VR_unattacked"]
+    assert {"ORR_5", "motion/ORR_5"} <= set(none)
+    assert_markdown_matches((tmp_path / "robustness.md").read_text(), results)

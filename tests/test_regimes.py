@@ -1,0 +1,365 @@
+"""Training regimes: no attack gradient reaches the optimiser, modes restored, data order independent of
+the regime, augmentation moves histories along the drawn direction, adversarial validation metrics."""
+
+import json
+
+import lightning as L
+import pytest
+import torch
+from torch import nn
+
+from advdo.attacks import AdvDO, Search
+from advdo.augment import DirectionalAugment
+from data.batch import PEDESTRIAN
+from data.datamodule import datamodule_from_config
+from models.base import Prediction, Predictor, agent_frame, from_agent_frame, to_agent_frame
+from models.lstm import LSTMPredictor
+from tests.factories import make_batch
+from tests.helpers import compose_config
+from train import build_module, train
+from trainers.module import TrajectoryModule
+from trainers.regimes import Adversarial, Augment, Benign, build_regime, derive_seed, stats_path
+
+TINY = ["data.num_train=24", "data.num_val=8", "data.num_test=8", "data.batch_size=8", "logger=none"]
+CHEAP = ["regime.attack_steps=2", "regime.val_attack_steps=1", "robustness.attacks=[]"]
+
+
+class Deterministic(Predictor):
+    """A noise-free trainable predictor with dropout (so eval/train mode matters for the attack)."""
+
+    def __init__(self, hist_len=4, fut_len=12, num_samples=5):
+        super().__init__()
+        self.fut_len, self.default_num_samples = fut_len, num_samples
+        self.net = nn.Sequential(nn.Linear(2 * hist_len, 16), nn.Tanh(), nn.Dropout(0.3))
+        self.head = nn.Linear(16, 2 * fut_len * num_samples)
+
+    def forward(self, batch, num_samples=None):
+        k = num_samples or self.default_num_samples
+        frame = agent_frame(batch)
+        h = self.net(to_agent_frame(batch.hist, *frame).flatten(2))
+        out = self.head(h).view(*h.shape[:2], -1, self.fut_len, 2)[:, :, :k]
+        return Prediction(samples=from_agent_frame(out, *frame))
+
+    def loss(self, batch):
+        eval_mode = [m for m in self.modules() if not m.training]
+        torch.manual_seed(0)  # dropout identical in every call: losses comparable across regimes
+        samples = self(batch).samples
+        err = ((samples - batch.fut[:, :, None]) ** 2).sum(-1).mean(-1).amin(-1)  # [B, N]
+        loss = (err * batch.pred_mask).sum() / batch.pred_mask.sum()
+        return {"loss": loss, "eval_modules": torch.tensor(float(len(eval_mode)))}
+
+
+def module_with(regime, predictor):
+    return TrajectoryModule(predictor, num_samples=5, regime=regime)
+
+
+def grads(module):
+    return [None if p.grad is None else p.grad.clone() for p in module.parameters()]
+
+
+@pytest.mark.parametrize("clean_weight", [0.0, 0.5])
+def test_zero_attack_steps_equals_benign(clean_weight):
+    batch = make_batch(4, 5)
+    torch.manual_seed(1)
+    benign = module_with(Benign(), LSTMPredictor(hidden=16, latent=4))
+    adversarial = module_with(
+        Adversarial(AdvDO(), attack_steps=0, clean_weight=clean_weight), LSTMPredictor(hidden=16, latent=4)
+    )
+    adversarial.load_state_dict(benign.state_dict())
+    with pytest.warns(UserWarning, match="self.log"):
+        loss_b = benign.training_step(batch, 3)
+        loss_a = adversarial.training_step(batch, 3)
+    loss_b.backward()
+    loss_a.backward()
+    if clean_weight == 0.0:  # the same random draws; with the mix the clean loss draws later numbers
+        assert torch.equal(loss_a, loss_b)
+        for ga, gb in zip(grads(adversarial), grads(benign), strict=True):
+            assert (ga is None and gb is None) or torch.equal(ga, gb)
+    else:
+        assert torch.isfinite(loss_a)
+
+
+def test_attack_leaves_grads_modes_and_rng_untouched():
+    predictor = Deterministic()
+    predictor.train()
+    predictor.net[2].eval()  # a mixed-mode model: every module's own mode must come back
+    for p in predictor.parameters():
+        p.grad = torch.full_like(p, 0.5)  # grads accumulated by an earlier micro-batch
+    before = [p.grad.clone() for p in predictor.parameters()]
+    regime = Adversarial(AdvDO(), attack_steps=3)
+    batch = make_batch(4, 5)
+    rng = torch.get_rng_state()
+    regime.attack(predictor, batch)
+    assert torch.equal(torch.get_rng_state(), rng)
+    losses, info = regime.losses(predictor, batch, (0, 0, 0))
+    assert info["attacked_batch"] == 1.0 and info["objective_gain"] > 0  # the attack did something
+    for p, g in zip(predictor.parameters(), before, strict=True):
+        assert torch.equal(p.grad, g) and p.requires_grad
+    assert predictor.training and not predictor.net[2].training
+    assert losses["eval_modules"] == 1  # the training loss ran in the caller's (train) modes
+    assert losses["loss"].requires_grad
+    benign_loss = predictor.loss(batch)["loss"]
+    assert losses["loss"] > benign_loss  # trained on the harder, attacked batch
+
+
+def test_clean_weight_and_adv_fraction():
+    predictor = Deterministic()
+    batch = make_batch(4, 5)
+    adv = Adversarial(AdvDO(), attack_steps=3).losses(predictor, batch, (0, 0, 0))[0]["loss"]
+    clean = predictor.loss(batch)["loss"]
+    mixed = Adversarial(AdvDO(), attack_steps=3, clean_weight=0.25).losses(predictor, batch, (0, 0, 0))[0]
+    assert mixed["loss"].item() == pytest.approx(0.75 * adv.item() + 0.25 * clean.item(), rel=1e-6)
+    never = Adversarial(AdvDO(), attack_steps=3, adv_fraction=0.0)
+    losses, info = never.losses(predictor, batch, (0, 0, 0))
+    assert info == {"attacked_batch": 0.0} and torch.equal(losses["loss"], clean)
+    half = Adversarial(AdvDO(), adv_fraction=0.3, seed=7)
+    picks = [half.attacks_batch((e, i, 0)) for e in range(4) for i in range(100)]
+    assert picks == [half.attacks_batch((e, i, 0)) for e in range(4) for i in range(100)]
+    assert 0.2 < sum(picks) / len(picks) < 0.4
+    rng = torch.get_rng_state()
+    half.attacks_batch((0, 1, 0))
+    assert torch.equal(torch.get_rng_state(), rng)
+    assert derive_seed(0, 1, 2) != derive_seed(0, 2, 1)
+
+
+def test_regime_errors():
+    with pytest.raises(ValueError, match="regime.clean_weight"):
+        Adversarial(AdvDO(), clean_weight=2.0)
+    with pytest.raises(ValueError, match="regime.attack_steps"):
+        Adversarial(AdvDO(), attack_steps=-1)
+    with pytest.raises(ValueError, match="regime.aug_prob"):
+        Augment(DirectionalAugment(), aug_prob=1.5)
+    cfg = compose_config("train", ["regime=benign", "regime.val_attacks=[nope]"])
+    with pytest.raises(ValueError, match="unknown attack 'nope'.*regime.val_attacks"):
+        build_regime(cfg, None)
+
+
+class _Recorder(L.Callback):
+    """Training batches seen (scene names) and the parameter grads right before each backward."""
+
+    def __init__(self):
+        self.order, self.problems, self.snapshot = [], [], None
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        self.order.append(tuple(batch.scene_name))
+
+    def on_before_backward(self, trainer, module, loss):
+        for i, p in enumerate(module.parameters()):
+            expected = None if self.snapshot is None else self.snapshot[i]
+            same = (p.grad is None and expected is None) or (
+                p.grad is not None and expected is not None and torch.equal(p.grad, expected)
+            )
+            if not same and p.grad is not None and self.snapshot is None:
+                same = not bool(p.grad.any())  # zeroed instead of set to None
+            if not same:
+                self.problems.append((trainer.global_step, i))
+
+    def on_after_backward(self, trainer, module):
+        self.snapshot = [None if p.grad is None else p.grad.clone() for p in module.parameters()]
+
+    def on_before_zero_grad(self, trainer, module, optimizer):
+        self.snapshot = None
+
+
+def _fit(overrides, tmp_path, epochs=2, **trainer_kwargs):
+    cfg = compose_config("train", ["data.num_train=32", *TINY[1:], *overrides], output_dir=tmp_path)
+    L.seed_everything(0)
+    dm = datamodule_from_config(cfg.data, cfg.paths.cache_dir)
+    module = build_module(cfg, dm)
+    recorder = _Recorder()
+    trainer = L.Trainer(
+        max_epochs=epochs,
+        accelerator="cpu",
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        inference_mode=False,
+        num_sanity_val_steps=0,
+        callbacks=[recorder],
+        **trainer_kwargs,
+    )
+    trainer.fit(module, datamodule=dm)
+    return recorder, trainer, module
+
+
+def test_data_order_and_no_gradient_leak_under_accumulation_and_amp(tmp_path):
+    lstm = [
+        "model.hidden=16",
+        "model.latent=4",
+        "regime.val_attacks=[advdo_opt_init]",
+        "regime.val_batches=1",
+    ]
+    benign, _, _ = _fit(["regime=benign", *lstm], tmp_path / "b")
+    adversarial, trainer, _ = _fit(
+        [
+            "regime=adversarial",
+            "regime.attack_steps=2",
+            "regime.clean_weight=0.5",
+            "regime.adv_fraction=0.5",
+            *lstm,
+        ],
+        tmp_path / "a",
+        accumulate_grad_batches=2,
+        precision="bf16-mixed",
+    )
+    augment, _, _ = _fit(["regime=augment", "regime.augmenter.steps=2", *lstm], tmp_path / "g")
+    assert len(benign.order) == 8 and len(set(benign.order[:4])) == 4
+    assert benign.order[:4] != benign.order[4:]  # shuffled per epoch ...
+    assert adversarial.order == benign.order == augment.order  # ... identically in every regime
+    assert not adversarial.problems, "the attack changed parameter grads before the training backward"
+    assert not benign.problems
+    assert "train_adversarial/attacked_batch" in trainer.callback_metrics
+    assert "val_adv/advdo_opt_init/minADE_5" in trainer.callback_metrics
+
+
+def test_adversarial_run_logs_val_and_test_attack_metrics(tmp_path):
+    overrides = ["regime=adversarial", *CHEAP, "logger=tensorboard", "trainer.max_epochs=1"]
+    cfg = compose_config("train", [*TINY[:-1], *overrides], output_dir=tmp_path)
+    metrics, objs = train(cfg)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved == pytest.approx(metrics)
+    for stage in ("val", "test"):
+        assert f"{stage}/minADE_5" in saved
+        for attack in ("advdo_opt_init", "search"):
+            for key in ("minADE_5", "minFDE_5", "MR_5", "ORR_5", "attacked", "deviation_mean"):
+                assert f"{stage}_adv/{attack}/{key}" in saved, (stage, attack, key)
+            assert saved[f"{stage}_adv/{attack}/violation_rate_clean"] >= 0
+        assert (
+            saved[f"{stage}_adv/advdo_opt_init/objective"]
+            >= saved[f"{stage}_adv/advdo_opt_init/objective_benign"]
+        )
+    # the search attack's bounds come from the training split, cached once
+    assert stats_path(cfg.data, cfg.paths.cache_dir).is_file()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags = set()
+    for events in (tmp_path / "tensorboard").glob("events.out.tfevents.*"):
+        acc = EventAccumulator(str(events), size_guidance={"images": 0})
+        acc.Reload()
+        tags |= set(acc.Tags()["images"])
+    assert {"val/scenes", "val_adv/advdo_opt_init/scenes", "val_adv/search/scenes"} <= tags
+    ckpt = torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=False)
+    assert ckpt["hyper_parameters"]["regime_name"] == "adversarial"
+    assert all(k.startswith("predictor.") for k in ckpt["state_dict"])
+
+
+def test_experiments_select_regime_and_attack():
+    expected = {
+        "benign": ("Benign", None),
+        "rob_search": ("Adversarial", "Search"),
+        "rob_ours": ("Adversarial", "AdvDO"),
+        "aug_advdo": ("Augment", None),
+    }
+    for name, (regime, attack) in expected.items():
+        for extra in ([], ["model=agentformer_small", "data=nuscenes"]):
+            cfg = compose_config("train", [f"experiment={name}", *extra])
+            assert cfg.regime._target_.endswith(regime), name
+            if attack:
+                assert cfg.attack._target_.endswith(attack), name
+            if extra:
+                assert cfg.data.name == "nuscenes" and cfg.model.d_model == 64
+
+
+# ---- augmentation ----
+
+
+def test_augment_moves_histories_along_directions_only_where_drawn():
+    batch = make_batch(6, 5)
+    types = batch.agent_type.clone()
+    types[:, 1] = PEDESTRIAN
+    hist_mask = batch.hist_mask.clone()
+    hist_mask[:, 2, 0] = False
+    batch = batch.replace(agent_type=types, hist_mask=hist_mask)
+    aug = DirectionalAugment(steps=10)
+    out = aug(batch, 1.0, torch.Generator().manual_seed(0))
+    eligible = aug.eligible(batch)
+    assert torch.equal(out.augmented, eligible) and not eligible[:, 1:3].any()
+    untouched = ~out.augmented
+    assert torch.equal(out.batch.hist[untouched], batch.hist[untouched])
+    assert torch.equal(out.batch.heading[untouched], batch.heading[untouched])
+    disp = (out.batch.hist - batch.hist)[out.augmented]  # [M, H, 2]
+    d = out.direction[out.augmented]
+    along = (disp * d[:, None]).sum(-1).mean(-1)
+    across = (disp[..., 0] * d[:, None, 1] - disp[..., 1] * d[:, None, 0]).mean(-1).abs()
+    assert (along > 0.2).all() and along.mean() > 2 * across.mean()
+    # opt_end: the current position stays, so the history still leads into the true future
+    assert (disp[:, -1].norm(dim=-1) < 1e-3).all()
+    # the four directions relative to the heading
+    cos = (
+        d * torch.stack([batch.heading[..., -1].cos(), batch.heading[..., -1].sin()], -1)[out.augmented]
+    ).sum(-1)
+    assert {round(v) for v in cos.tolist()} == {-1, 0, 1}
+    none = aug(batch, 0.0, torch.Generator().manual_seed(0))
+    assert not none.augmented.any() and torch.equal(none.batch.hist, batch.hist)
+    assert torch.equal(batch.hist, make_batch(6, 5).hist)  # input untouched
+
+
+def test_augment_batched_equals_per_agent_and_collision_term_resists():
+    batch = make_batch(3, 4)
+    aug = DirectionalAugment(steps=6)
+    hist, mask, heading = batch.hist[:, 0], batch.hist_mask[:, 0], batch.heading[:, 0]
+    d = torch.stack([-heading[:, -1].sin(), heading[:, -1].cos()], -1)  # left
+    others, valid = batch.hist, batch.hist_mask & (torch.arange(4) > 0)[None, :, None]
+    together, _ = aug.optimise(hist, mask, heading, d, others, valid, batch.dt)
+    for b in range(3):
+        alone, _ = aug.optimise(
+            hist[b : b + 1],
+            mask[b : b + 1],
+            heading[b : b + 1],
+            d[b : b + 1],
+            others[b : b + 1],
+            valid[b : b + 1],
+            batch.dt,
+        )
+        assert torch.allclose(together[b], alone[0], atol=1e-4)
+    # a neighbour 2.5 m to the left: a strong collision term keeps the agent further from it
+    t = torch.arange(4.0)
+    me = torch.stack([5 * t * 0.5, torch.zeros(4)], -1)[None]  # 5 m/s along +x
+    other = (me + torch.tensor([0.0, 2.5]))[:, None]
+    left = torch.tensor([[0.0, 1.0]])
+    ok = torch.ones(1, 1, 4, dtype=torch.bool)
+    args = (me, torch.ones(1, 4, dtype=torch.bool), torch.zeros(1, 4), left, other, ok, 0.5)
+    free, _ = DirectionalAugment(steps=10, gamma=0.0).optimise(*args)
+    held, _ = DirectionalAugment(steps=10, gamma=20.0).optimise(*args)
+    assert free[0, :, 1].mean() > held[0, :, 1].mean()
+
+
+def test_search_bounds_come_from_train_split_without_touching_rng(tmp_path):
+    cfg = compose_config(
+        "train",
+        [*TINY, "regime=adversarial", "attack=search", "regime.val_attacks=[search]"],
+        output_dir=tmp_path,
+    )
+    dm = datamodule_from_config(cfg.data, cfg.paths.cache_dir)
+    rng = torch.get_rng_state()
+    regime = build_regime(cfg, dm)
+    assert torch.equal(torch.get_rng_state(), rng)
+    assert isinstance(regime.attack, Search) and regime.attack.steps == cfg.regime.attack_steps
+    assert regime.val_attacks["search"].steps == cfg.regime.val_attack_steps
+    assert regime.attack.stats.source.endswith("train")
+    assert stats_path(cfg.data, cfg.paths.cache_dir).is_file()
+
+
+def test_table_c_brackets_are_differences_to_the_benign_model():
+    from benchmarks.table_c import table
+
+    def job(label, regime, ade, mr):
+        metrics = {"minADE_5": ade, "minFDE_5": 2 * ade, "MR_5": mr, "ORR_5": 0.1}
+        return {
+            "label": label,
+            "regime": regime,
+            "model": "M",
+            "data": "d",
+            "num_samples": 5,
+            "results": {"none": metrics, "advdo_opt_init": {**metrics, "minADE_5": ade + 1}},
+        }
+
+    text = table([job("Rob-ours", "adversarial", 2.38, 0.351), job("Benign", "benign", 1.83, 0.282)])
+    lines = text.splitlines()
+    assert lines[4] == "| Benign | none | 1.83 | 3.66 | 28.2 % | 10.0 % |"  # the reference comes first
+    assert "| Rob-ours | none | 2.38 (+0.55) | 4.76 (+1.10) | 35.1 % (+6.9 %) | 10.0 % (+0.0 %) |" in lines
+    assert (
+        "| Rob-ours | advdo_opt_init | 3.38 (+0.55) | 4.76 (+1.10) | 35.1 % (+6.9 %) | 10.0 % (+0.0 %) |"
+        in lines
+    )

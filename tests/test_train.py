@@ -1,0 +1,117 @@
+"""The training spine end to end: smoke runs per model, outputs, resume, test-only runs, real data."""
+
+import json
+
+import pytest
+import torch
+
+from tests.helpers import CONF, compose_config
+from train import train
+
+TRAINABLE = sorted(
+    p.stem for p in (CONF / "model").glob("*.yaml") if p.stem not in {"constant_velocity", "agentformer_dlow"}
+)
+TINY = ["data.num_train=24", "data.num_val=8", "data.num_test=8", "data.batch_size=8", "logger=none"]
+
+
+@pytest.mark.parametrize("model", TRAINABLE)
+def test_fast_dev_run_per_model(model, tmp_path):
+    cfg = compose_config("train", [f"model={model}", "debug=fast_dev_run", *TINY], output_dir=tmp_path)
+    metrics, _ = train(cfg)
+    assert metrics["test/minADE_5"] > 0
+    assert (tmp_path / "metrics.json").is_file()
+
+
+def test_dlow_stage_trains_on_a_stage1_checkpoint(tmp_path):
+    stage1 = compose_config(
+        "train", ["model=agentformer_small", "trainer.max_epochs=1", *TINY], output_dir=tmp_path / "s1"
+    )
+    train(stage1)
+    ckpt = tmp_path / "s1" / "checkpoints" / "last.ckpt"
+    dlow = compose_config(
+        "train",
+        [
+            "model=agentformer_dlow",
+            f"model.predictor_ckpt={ckpt}",
+            "model.qnet_mlp=[32]",
+            "debug=fast_dev_run",
+            *TINY,
+        ],
+        output_dir=tmp_path / "s2",
+    )
+    metrics, objs = train(dlow)
+    assert metrics["test/minADE_5"] > 0
+    module = objs["module"]
+    assert module.predictor.predictor.p_z_net.in_features == 64  # small preset, read from the checkpoint
+    assert not any(p.requires_grad for p in module.predictor.predictor.parameters())
+
+
+def test_default_run_writes_outputs_and_metric_keys(tmp_path):
+    overrides = ["trainer.max_epochs=1", "data.num_train=64", "data.num_val=16", "data.num_test=16"]
+    cfg = compose_config("train", overrides, output_dir=tmp_path)
+    metrics, _ = train(cfg)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved == pytest.approx(metrics)
+    for key in (
+        "test/minADE_5",
+        "test/minFDE_5",
+        "test/MR_5",
+        "test/ORR_5",
+        "test/MR_steps_5",
+        "test/ORR_steps_5",
+        "val/minADE_5",
+    ):
+        assert key in saved, key
+    assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
+    assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_resume_from_last_checkpoint_continues_training(tmp_path):
+    common = ["data.num_train=32", "data.num_val=8", "data.num_test=8", "data.batch_size=16", "logger=none"]
+    first = compose_config("train", ["trainer.max_epochs=1", *common], output_dir=tmp_path / "a")
+    _, objs = train(first)
+    steps_after_first = objs["trainer"].global_step
+    last = tmp_path / "a" / "checkpoints" / "last.ckpt"
+    resumed = compose_config(
+        "train", ["trainer.max_epochs=2", f"ckpt_path={last}", *common], output_dir=tmp_path / "b"
+    )
+    _, objs = train(resumed)
+    assert objs["trainer"].current_epoch == 2
+    assert objs["trainer"].global_step == 2 * steps_after_first
+    state = torch.load(last, weights_only=False)
+    assert state["epoch"] == 0
+
+
+def test_constant_velocity_test_only_and_refuses_training(tmp_path):
+    cfg = compose_config("train", ["model=constant_velocity", "train=false", *TINY], output_dir=tmp_path)
+    metrics, _ = train(cfg)
+    assert {"test/minADE_5", "test/ORR_5"} <= set(metrics)
+    cfg = compose_config(
+        "train", ["model=constant_velocity", "debug=fast_dev_run", *TINY], output_dir=tmp_path / "t"
+    )
+    with pytest.raises(ValueError, match="no trainable parameters; use train=false"):
+        train(cfg)
+
+
+@pytest.mark.real_data
+def test_lstm_short_train_on_nuscenes_beats_constant_velocity(data_root, tmp_path):
+    data = ["data=nuscenes", f"data.root={data_root}", "data.test_split=val", "logger=none", "callbacks=none"]
+    cv = compose_config(
+        "train", ["model=constant_velocity", "train=false", *data], output_dir=tmp_path / "cv"
+    )
+    cv_metrics, _ = train(cv)
+    assert cv_metrics["test/minADE_5"] == pytest.approx(4.795, abs=0.01)  # reference-notes §7 cross-check
+    lstm = compose_config(
+        "train",
+        [
+            "model=lstm",
+            "trainer.max_epochs=1",
+            "data.max_train_records=3000",
+            "+trainer.limit_val_batches=0",
+            *data,
+        ],
+        output_dir=tmp_path / "lstm",
+    )
+    lstm_metrics, _ = train(lstm)
+    assert lstm_metrics["test/minADE_5"] < cv_metrics["test/minADE_5"]
+    assert lstm_metrics["test/minFDE_5"] < cv_metrics["test/minFDE_5"]

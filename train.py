@@ -1,0 +1,166 @@
+"""Train (and test) a trajectory predictor: `python train.py [group=option ...] [key=value ...]`.
+
+A thin Hydra wrapper around `train(cfg)`, which tests import and call with composed configs. The
+training regime (`regime=benign|adversarial|augment`, with the `attack` group for adversarial training)
+is built by `trainers.regimes.build_regime`. After testing, the test split is evaluated under the
+`robustness.attacks` at full strength (`trainers.robustness`) and the clean-vs-attacked table is printed
+and written to robustness.md / robustness.json. `main` returns `optimized_metric` for sweepers.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import hydra
+import lightning as L
+import torch
+from hydra.experimental.callback import Callback
+from hydra.utils import instantiate
+from lightning.pytorch.callbacks import LearningRateMonitor
+from omegaconf import DictConfig, OmegaConf
+
+from data.datamodule import TrajectoryDataModule, datamodule_from_config
+from trainers.module import TrajectoryModule
+from trainers.regimes import build_attacks, build_regime, with_steps
+from trainers.robustness import evaluate_attacks, format_table, report
+
+log = logging.getLogger(__name__)
+
+
+def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule | None = None) -> TrajectoryModule:
+    """The module; `datamodule` supplies the training split's statistics when a `search` attack needs them."""
+    optim = cfg.optim
+    return TrajectoryModule(
+        predictor=instantiate(cfg.model),
+        num_samples=cfg.data.num_samples,
+        optimizer=instantiate(optim.optimizer),
+        scheduler=instantiate(optim.scheduler) if optim.get("scheduler") else None,
+        scheduler_interval=optim.get("interval", "epoch"),
+        lr=optim.lr,
+        model_config=OmegaConf.to_container(cfg.model, resolve=True),
+        regime=build_regime(cfg, datamodule) if cfg.get("regime") is not None else None,
+    )
+
+
+def build_trainer(cfg: DictConfig) -> L.Trainer:
+    callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
+    loggers = [instantiate(c) for c in (cfg.get("logger") or {}).values() if c is not None]
+    if not loggers:  # nothing to monitor the learning rate into
+        callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
+    return instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+
+
+def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
+    """Fit and/or test as configured; writes metrics.json in the run dir and returns the metrics."""
+    if cfg.get("seed") is not None:
+        L.seed_everything(cfg.seed, workers=True)
+    output_dir = Path(cfg.paths.output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    datamodule = datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=cfg.get("seed") or 0)
+    module = build_module(cfg, datamodule)
+    trainer = build_trainer(cfg)
+    if trainer.world_size > 1:
+        # parse (and cache) every split here, before `fit` starts the other DDP ranks, so that they read
+        # the parse cache instead of writing it at the same time
+        datamodule.setup()
+    metrics: dict[str, float] = {}
+
+    if not cfg.train and cfg.get("ckpt_path") is None and module.predictor.trainable:
+        log.warning("train=false without ckpt_path: testing an untrained %s", type(module.predictor).__name__)
+    if cfg.train:
+        trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+        metrics.update(_scalars(trainer.callback_metrics))
+    if cfg.get("test"):
+        ckpt_path = cfg.get("ckpt_path") if not cfg.train else None
+        if cfg.train and trainer.checkpoint_callback is not None:
+            ckpt_path = trainer.checkpoint_callback.best_model_path or None
+        trainer.test(module, datamodule=datamodule, ckpt_path=ckpt_path)
+        metrics.update(_scalars(trainer.callback_metrics))
+
+    objects = {"module": module, "trainer": trainer, "datamodule": datamodule}
+    if not trainer.is_global_zero:  # DDP: rank 0 writes the outputs
+        return metrics, objects
+    (output_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True))
+    attacks = list((cfg.get("robustness") or {}).get("attacks") or [])
+    if cfg.get("test") and attacks and not cfg.trainer.get("fast_dev_run"):
+        objects["robustness"] = robustness_table(cfg, module, datamodule, attacks, output_dir)
+    outputs = [
+        f"{p.name}{'/' if p.is_dir() else ''}" for p in sorted(output_dir.iterdir()) if p.name[0] != "."
+    ]
+    log.info("outputs: %s (%s)", output_dir.resolve(), ", ".join(outputs))
+    print(f"Run outputs: {output_dir.resolve()} ({', '.join(outputs)})")
+    return metrics, objects
+
+
+def robustness_table(
+    cfg: DictConfig,
+    module: TrajectoryModule,
+    datamodule: TrajectoryDataModule,
+    attacks: list[str],
+    output_dir: Path,
+) -> dict[str, dict[str, float]]:
+    """The tested predictor under `robustness.attacks` on the test split; prints and writes the table."""
+    rcfg = cfg.robustness
+    built = build_attacks(attacks, datamodule, cfg.data, cfg.paths.cache_dir)
+    built = {
+        name: with_steps(a, rcfg.get("steps"), "robustness.steps") if hasattr(a, "steps") else a
+        for name, a in built.items()
+    }
+    results = evaluate_attacks(
+        module.predictor,
+        datamodule.test_dataloader(),
+        built,
+        cfg.data.num_samples,
+        max_batches=rcfg.get("max_batches"),
+        progress=False,
+        seed=cfg.seed or 0,
+    )
+    steps = rcfg.get("steps") or "the attacks' own"
+    title = f"{type(module.predictor).__name__} ({module.regime.name} training), test split, {steps} steps"
+    (output_dir / "robustness.json").write_text(json.dumps(results, indent=2, sort_keys=True))
+    (output_dir / "robustness.md").write_text(report(results, title))
+    print(f"\n{title}: clean vs attacked (attacked scenes)\n{format_table(results)}\n")
+    return results
+
+
+def _scalars(values: dict) -> dict[str, float]:
+    return {k: float(v) for k, v in values.items() if isinstance(v, torch.Tensor | float | int) and "/" in k}
+
+
+class SweepSummary(Callback):
+    """Hydra callback: sweep_summary.json / .md in the sweep dir, one row per job (overrides, metric)."""
+
+    def on_multirun_end(self, config: DictConfig, **kwargs: Any) -> None:
+        sweep = Path(config.hydra.sweep.dir)
+        key = config.get("optimized_metric")
+        rows = []
+        for job in sorted((p for p in sweep.iterdir() if p.is_dir()), key=lambda p: (len(p.name), p.name)):
+            overrides_file, metrics_file = job / ".hydra" / "overrides.yaml", job / "metrics.json"
+            if not overrides_file.is_file():
+                continue
+            metrics = json.loads(metrics_file.read_text()) if metrics_file.is_file() else {}
+            overrides = [str(o) for o in OmegaConf.load(overrides_file)]
+            rows.append({"job": job.name, "overrides": overrides, key: metrics.get(key), "metrics": metrics})
+        (sweep / "sweep_summary.json").write_text(json.dumps(rows, indent=2))
+        lines = [f"| job | {key} | overrides |", "|---|---:|---|"]
+        for row in sorted(rows, key=lambda r: (r[key] is None, r[key] or 0.0)):
+            value = "-" if row[key] is None else f"{row[key]:.4f}"
+            lines.append(f"| {row['job']} | {value} | {' '.join(row['overrides'])} |")
+        (sweep / "sweep_summary.md").write_text("\n".join(lines) + "\n")
+        log.info("sweep summary: %s", sweep / "sweep_summary.md")
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="train")
+def main(cfg: DictConfig) -> float | None:
+    metrics, _ = train(cfg)
+    key = cfg.get("optimized_metric")
+    if key and key not in metrics:
+        log.warning("optimized_metric=%s is not among the run's metrics %s", key, sorted(metrics))
+    return metrics.get(key) if key else None
+
+
+if __name__ == "__main__":
+    main()

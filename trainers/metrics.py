@@ -1,0 +1,88 @@
+"""Prediction metrics as one torchmetrics Metric, agent-weighted over `pred_mask`, DDP-safe.
+
+Names (contract; K = number of samples):
+- `minADE_K` / `minFDE_K`: best of K, mean over scored agents (metres); ADE and FDE minimised separately.
+- `MR_K`: nuScenes devkit miss rate: share of agents whose best-of-K trajectory (by max point error) has
+  max point error > 2 m.
+- `MR_steps_K`: the AdvDO authors' variant: per agent, the share of future steps with error > 2 m,
+  minimised over samples, averaged over agents.
+- `ORR_K`: nuScenes devkit off-road rate: share of predicted trajectories (all K per agent) with any point
+  off the drivable area, averaged per agent then over agents.
+- `ORR_steps_K`: share of predicted points off the drivable area, averaged over samples and agents.
+Off-road metrics exist only for data with maps: without maps their keys are absent, never 0.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+from torchmetrics import Metric
+
+from data.batch import SceneBatch
+
+MISS_THRESHOLD_M = 2.0
+
+
+def per_agent_errors(samples: Tensor, batch: SceneBatch) -> dict[str, Tensor]:
+    """Per-agent [B, N] best-of-K errors from samples [B, N, K, T, 2] (masked future steps ignored)."""
+    err = torch.linalg.vector_norm(samples - batch.fut[:, :, None], dim=-1)  # [B, N, K, T]
+    step = batch.fut_mask[:, :, None].to(err.dtype)  # [B, N, 1, T]
+    steps = step.sum(-1).clamp(min=1)
+    last = (batch.fut_mask.long().cumsum(-1).argmax(-1))[:, :, None, None]  # last valid future step
+    ade = (err * step).sum(-1) / steps  # [B, N, K]
+    fde = torch.gather(err, 3, last.expand(*err.shape[:3], 1)).squeeze(-1)
+    max_err = (err * step).amax(-1)
+    miss_steps = ((err > MISS_THRESHOLD_M).to(err.dtype) * step).sum(-1) / steps
+    return {
+        "minADE": ade.amin(-1),
+        "minFDE": fde.amin(-1),
+        "MR": (max_err.amin(-1) > MISS_THRESHOLD_M).to(err.dtype),
+        "MR_steps": miss_steps.amin(-1),
+    }
+
+
+def per_agent_offroad(samples: Tensor, batch: SceneBatch) -> dict[str, Tensor]:
+    """Per-agent [B, N] off-road rates of samples [B, N, K, T, 2]; needs batch.maps."""
+    off = ~batch.maps.is_drivable(samples)  # [B, N, K, T]
+    return {"ORR": off.any(-1).float().mean(-1), "ORR_steps": off.float().mean((-1, -2))}
+
+
+class TrajectoryMetrics(Metric):
+    """Sums of per-agent errors over scored agents; `compute()` returns the named means."""
+
+    full_state_update = False
+    higher_is_better = False
+
+    def __init__(self, num_samples: int, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.num_samples = num_samples
+        for name in ("minADE", "minFDE", "MR", "MR_steps", "ORR", "ORR_steps"):
+            self.add_state(name, default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("agents", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("map_agents", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(self, samples: Tensor, batch: SceneBatch, mask: Tensor | None = None) -> None:
+        """samples [B, N, K, T, 2]; `mask` [B, N] restricts the scored agents further (e.g. Motion only)."""
+        if samples.shape[2] != self.num_samples:
+            raise ValueError(f"metrics expect K={self.num_samples} samples, got {samples.shape[2]}")
+        scored = batch.pred_mask if mask is None else batch.pred_mask & mask
+        weight = scored.to(torch.float64)
+        samples = samples.detach()
+        for name, value in per_agent_errors(samples, batch).items():
+            setattr(self, name, getattr(self, name) + (value.to(torch.float64) * weight).sum())
+        self.agents += weight.sum()
+        if batch.maps is not None:
+            for name, value in per_agent_offroad(samples, batch).items():
+                setattr(self, name, getattr(self, name) + (value.to(torch.float64) * weight).sum())
+            self.map_agents += weight.sum()
+
+    def compute(self) -> dict[str, Tensor]:
+        k = self.num_samples
+        out = {}
+        if self.agents > 0:
+            for name in ("minADE", "minFDE", "MR", "MR_steps"):
+                out[f"{name}_{k}"] = (getattr(self, name) / self.agents).float()
+        if self.map_agents > 0:
+            for name in ("ORR", "ORR_steps"):
+                out[f"{name}_{k}"] = (getattr(self, name) / self.map_agents).float()
+        return out

@@ -1,0 +1,274 @@
+"""Training regimes of `TrajectoryModule`: how a training batch becomes a loss (`regime=` config group).
+
+- `Benign`: the predictor's own loss.
+- `Adversarial` (Rob-ours with `attack=advdo_opt_init`, Rob-search with `attack=search`): the batch is
+  attacked first (the attack puts the predictor in eval mode, freezes its parameters, isolates the RNG,
+  takes `torch.autograd.grad` w.r.t. the perturbation only and restores everything), then the loss is
+  taken on the detached adversarial batch, optionally mixed with the clean loss (`clean_weight`).
+  Which batches are attacked (`adv_fraction`) is drawn from a generator seeded by the batch's position,
+  never from the global RNG.
+- `Augment`: AdvDO as a model-free data generator (`advdo.augment.DirectionalAugment`); augmented
+  histories replace the originals with probability `aug_prob` per eligible agent.
+
+Every regime also carries the attacks that validation and test run (`val_attacks`, with
+`val_attack_steps` PGD steps), so benign and robust runs log the same `val_adv/<attack>/...` keys.
+
+Randomness: a step's random numbers come from a seed derived from (regime seed, purpose, epoch,
+batch index, rank) (`derive_seed`), so the data order, which comes from the global RNG, does not depend
+on what a training step does (attack or not, extra clean loss or not).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import logging
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import numpy as np
+import torch
+from hydra.utils import get_class, instantiate
+from lightning.pytorch.utilities.seed import isolate_rng
+from omegaconf import DictConfig, OmegaConf
+from torch import Tensor, nn
+from torch.utils.data import DataLoader
+
+from advdo.attacks import AttackResult
+from advdo.augment import DirectionalAugment
+from advdo.bounds import DatasetBounds
+from data.batch import SceneBatch
+from data.scenes import SceneDataset
+
+log = logging.getLogger(__name__)
+
+CONF_DIR = Path(__file__).resolve().parents[1] / "conf"
+Attack = Callable[[nn.Module, SceneBatch], AttackResult]
+StepKey = tuple[int, int, int]  # (epoch, batch index, global rank)
+
+# purposes of derived seeds
+NOISE, FRACTION, AUGMENT, EVAL = 1, 2, 3, 4
+
+
+def derive_seed(*keys: int) -> int:
+    """A 63-bit seed from integer keys (numpy SeedSequence: distinct keys give independent streams)."""
+    state = np.random.SeedSequence([int(k) & 0xFFFFFFFF for k in keys]).generate_state(2, np.uint32)
+    return (int(state[0]) << 31) ^ int(state[1])
+
+
+def with_steps(attack: Attack, steps: int | None, key: str) -> Attack:
+    """A copy of `attack` with `steps` PGD steps (None: unchanged); `key` names the config key in errors."""
+    if steps is None:
+        return attack
+    if not hasattr(attack, "steps"):
+        raise ValueError(f"{key}={steps}, but attack {type(attack).__name__} has no steps")
+    if steps < 0:
+        raise ValueError(f"{key} must be >= 0, got {steps}")
+    out = copy.copy(attack)
+    out.steps = steps
+    return out
+
+
+class Regime:
+    """Benign training; the base of the other regimes (validation attacks, seeds)."""
+
+    name = "benign"
+
+    def __init__(
+        self,
+        val_attacks: Mapping[str, Attack] | None = None,
+        val_attack_steps: int | None = None,
+        val_batches: int | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.val_attacks = {
+            name: with_steps(a, val_attack_steps, "regime.val_attack_steps")
+            for name, a in (val_attacks or {}).items()
+        }
+        if val_batches is not None and val_batches < 0:
+            raise ValueError(f"regime.val_batches must be >= 0 or null, got {val_batches}")
+        self.val_batches = val_batches
+        self.seed = seed
+
+    def losses(
+        self, predictor: nn.Module, batch: SceneBatch, key: StepKey
+    ) -> tuple[dict[str, Tensor], dict[str, float]]:
+        """(the predictor's losses, with a 'loss' entry; scalar diagnostics of the regime)."""
+        return predictor.loss(batch), {}
+
+    def attacks_val_batch(self, batch_idx: int) -> bool:
+        return bool(self.val_attacks) and (self.val_batches is None or batch_idx < self.val_batches)
+
+
+Benign = Regime
+
+
+class Adversarial(Regime):
+    """Adversarial training (module docstring); `attack_steps` overrides the attack's own steps."""
+
+    name = "adversarial"
+
+    def __init__(
+        self,
+        attack: Attack,
+        attack_steps: int | None = None,
+        clean_weight: float = 0.0,
+        adv_fraction: float = 1.0,
+        **common,
+    ) -> None:
+        super().__init__(**common)
+        if not 0.0 <= clean_weight <= 1.0:
+            raise ValueError(f"regime.clean_weight must be in [0, 1], got {clean_weight}")
+        if not 0.0 <= adv_fraction <= 1.0:
+            raise ValueError(f"regime.adv_fraction must be in [0, 1], got {adv_fraction}")
+        self.attack = with_steps(attack, attack_steps, "regime.attack_steps")
+        self.clean_weight, self.adv_fraction = clean_weight, adv_fraction
+
+    def attacks_batch(self, key: StepKey) -> bool:
+        """Whether this training batch is attacked: a Bernoulli(adv_fraction) draw seeded by its key."""
+        if self.adv_fraction >= 1.0:
+            return True
+        g = torch.Generator().manual_seed(derive_seed(self.seed, FRACTION, *key[:2]))
+        return bool(torch.rand((), generator=g) < self.adv_fraction)
+
+    def losses(
+        self, predictor: nn.Module, batch: SceneBatch, key: StepKey
+    ) -> tuple[dict[str, Tensor], dict[str, float]]:
+        if not self.attacks_batch(key):
+            return predictor.loss(batch), {"attacked_batch": 0.0}
+        result = self.attack(predictor, batch)
+        adv_batch = result.batch.replace(
+            hist=result.batch.hist.detach(), heading=result.batch.heading.detach()
+        )
+        adv = predictor.loss(adv_batch)
+        info = {"attacked_batch": 1.0, **attack_summary(result)}
+        if self.clean_weight == 0.0:
+            return adv, info
+        clean = predictor.loss(batch)
+        w = self.clean_weight
+        losses = {name: (1 - w) * adv[name] + w * clean[name] for name in adv.keys() & clean.keys()}
+        losses["loss_adv"], losses["loss_clean"] = adv["loss"].detach(), clean["loss"].detach()
+        return losses, info
+
+
+class Augment(Regime):
+    """Directional deviation augmentation (module docstring)."""
+
+    name = "augment"
+
+    def __init__(self, augmenter: DirectionalAugment, aug_prob: float = 0.5, **common) -> None:
+        super().__init__(**common)
+        if not 0.0 <= aug_prob <= 1.0:
+            raise ValueError(f"regime.aug_prob must be in [0, 1], got {aug_prob}")
+        self.augmenter, self.aug_prob = augmenter, aug_prob
+
+    def losses(
+        self, predictor: nn.Module, batch: SceneBatch, key: StepKey
+    ) -> tuple[dict[str, Tensor], dict[str, float]]:
+        g = torch.Generator().manual_seed(derive_seed(self.seed, AUGMENT, *key))
+        out = self.augmenter(batch, self.aug_prob, g)
+        eligible = self.augmenter.eligible(batch)
+        count = int(out.augmented.sum())
+        info = {
+            "augmented": count / max(int(eligible.sum()), 1),
+            "aug_deviation": float(out.deviation.sum()) / max(count, 1),
+        }
+        return predictor.loss(out.batch), info
+
+
+def attack_summary(result: AttackResult) -> dict[str, float]:
+    """Scalar diagnostics of a training attack: share of scenes attacked, objective gain, deviation."""
+    attacked = result.attacked
+    n = max(int(attacked.sum()), 1)
+    out = {"attacked_scenes": float(attacked.float().mean()) if attacked.numel() else 0.0}
+    d = result.diagnostics
+    if "objective" in d and "objective_benign" in d:
+        out["objective_gain"] = float(((d["objective"] - d["objective_benign"]) * attacked).sum()) / n
+    if "deviation_mean" in d:
+        out["deviation"] = float((d["deviation_mean"] * attacked).sum()) / n
+    return out
+
+
+# ---- building regimes and attacks from configs (train.py, benchmarks, eval) ----
+
+
+def attack_config(name: str, data_cfg: DictConfig) -> DictConfig:
+    """conf/attack/<name>.yaml with its `${data.*}` interpolations resolved against `data_cfg`."""
+    path = CONF_DIR / "attack" / f"{name}.yaml"
+    if not path.is_file():
+        options = sorted(p.stem for p in (CONF_DIR / "attack").glob("*.yaml"))
+        raise ValueError(f"unknown attack {name!r} (regime.val_attacks); options: {options}")
+    root = OmegaConf.create({"data": OmegaConf.to_container(data_cfg, resolve=True)})
+    root.attack = OmegaConf.load(path)
+    return root.attack
+
+
+def needs_stats(node: DictConfig) -> bool:
+    """Is this a `search` attack config whose dataset-statistics bounds are not given yet."""
+    return (
+        str(node.get("_target_", "")).endswith(".Search")
+        and node.get("bounds", "stats") == "stats"
+        and OmegaConf.is_missing(node, "stats")
+    )
+
+
+def stats_path(data_cfg: DictConfig, cache_dir: str | Path) -> Path:
+    """Where the training split's DatasetBounds are cached, keyed by the data source config."""
+    keyed = {
+        "source": OmegaConf.to_container(data_cfg.source, resolve=True),
+        "max_train_records": data_cfg.get("max_train_records"),
+    }
+    key = hashlib.sha1(json.dumps(keyed, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    return Path(cache_dir).expanduser() / f"bounds-{data_cfg.name}-{key}.json"
+
+
+def dataset_bounds(datamodule, data_cfg: DictConfig, cache_dir: str | Path) -> Path:
+    """The train split's DatasetBounds JSON (computed once, in order, without touching the global RNG)."""
+    path = stats_path(data_cfg, cache_dir)
+    if path.is_file():
+        return path
+    ds = datamodule.dataset("train")
+    log.info("computing dataset-statistics bounds of %s for the search attack -> %s", ds.name, path)
+    no_maps = SceneDataset(ds.arrays, ds.dt, None, ds.dense_dt, ds.dense_hist_steps, ds.name)
+    with isolate_rng():
+        loader = DataLoader(no_maps, batch_size=256, shuffle=False, collate_fn=no_maps.collate)
+        bounds = DatasetBounds.from_batches(loader, source=ds.name)
+    tmp = path.with_suffix(f".{id(bounds)}.tmp")
+    bounds.save(tmp)
+    tmp.replace(path)  # atomic: DDP ranks may compute it at the same time
+    return path
+
+
+def build_attack(node: DictConfig, datamodule, data_cfg: DictConfig, cache_dir: str | Path) -> Attack:
+    """Instantiate an attack config; a `search` attack gets the training split's statistics bounds."""
+    node = copy.deepcopy(node)
+    if needs_stats(node):
+        node.stats = str(dataset_bounds(datamodule, data_cfg, cache_dir))
+    return instantiate(node, _convert_="all")
+
+
+def build_attacks(
+    names: list[str], datamodule, data_cfg: DictConfig, cache_dir: str | Path
+) -> dict[str, Attack]:
+    """{name: attack} for conf/attack names (the paper's settings; override steps with `with_steps`)."""
+    return {
+        name: build_attack(attack_config(name, data_cfg), datamodule, data_cfg, cache_dir) for name in names
+    }
+
+
+def build_regime(cfg: DictConfig, datamodule) -> Regime:
+    """The configured regime (cfg.regime) with its training attack (cfg.attack) and validation attacks."""
+    rcfg = cfg.regime
+    cache_dir = cfg.paths.cache_dir
+    val_names = list(rcfg.get("val_attacks") or [])
+    kwargs = {
+        "val_attacks": build_attacks(val_names, datamodule, cfg.data, cache_dir),
+        "seed": cfg.seed or 0,
+    }
+    if issubclass(get_class(rcfg._target_), Adversarial):
+        if cfg.get("attack") is None:
+            raise ValueError("regime=adversarial needs an attack: set attack=advdo_opt_init|search")
+        kwargs["attack"] = build_attack(cfg.attack, datamodule, cfg.data, cache_dir)
+    rest = OmegaConf.masked_copy(rcfg, [k for k in rcfg if k != "val_attacks"])
+    return instantiate(rest, _partial_=True)(**kwargs)

@@ -1,0 +1,423 @@
+"""Robustness of a predictor under attacks: prediction and realism metrics per attack, tables, figures.
+
+`evaluate_attacks` runs every attack over the same batches and scores the predictions on each attack's
+`result.batch` (its rows may differ from the input's for agent="each"). Key groups of the flat result
+dict (K = `num_samples`):
+
+- `minADE_K`, `minFDE_K`, `MR_K`, `MR_steps_K`, `ORR_K`, `ORR_steps_K` (ORR only with maps): all scored
+  agents of the **attacked scenes** (those with an adversarial agent; the paper's evaluation frames).
+  The choice of scenes and agents depends on the data only, so every attack and every model is scored on
+  the same agents. `motion/...`: the adversarial agent; `interaction/...`: the other scored agents of the
+  attacked scenes. `benign/...` (also `benign/motion/`, `benign/interaction/`): the same agents predicted
+  from the unmodified scenes; `minADE_K_change` / `minFDE_K_change`: relative increase over benign.
+- `all_scenes/...`: every scene of the split, skipped ones unchanged (for `none`: the clean test metrics).
+- Realism of the adversarial agents' histories in the attacked scenes (`advdo.realism`): `VR`,
+  `VR_curvature`, `VR_acceleration`; `VR_unattacked`, the floor: the same agents' original histories;
+  `deviation_mean` / `deviation_max` (per history mean / max distance at the observed steps, averaged);
+  `similarity/<dtw|frechet|pcm|area|curve_length>` (means over histories where defined).
+- Counts: `scenes` (input), `rows`, `attacked`, `changed` (attacked rows whose history moved),
+  `skipped/<reason>`, `agents`, `motion/agents`, `interaction/agents`; `seconds`, `scenes_per_s`.
+
+A consecutive-frame attack (`attack.num_frames` = L_p > 1) needs batches with H + L_p - 1 history steps;
+its predictions are scored on the L_p windows (`advdo.attacks.consecutive_windows`) and realism on the
+whole long history. Predictions of batch i are drawn under `torch.manual_seed(seed + i)` (benign and
+adversarial alike, the global RNG state restored), so a stochastic model's sampling noise does not count
+as attack effect and `none` reproduces the clean metrics.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import re
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+from lightning.pytorch.utilities.seed import isolate_rng
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from torch import Tensor, nn
+
+from advdo.attacks import SKIP_NAMES, AttackResult, consecutive_windows
+from advdo.bounds import PhysicalBounds
+from advdo.realism import SIMILARITIES, curve_similarity, history_deviation, violation_rate
+from data.batch import SceneBatch
+from trainers.metrics import TrajectoryMetrics
+from trainers.plotting import plot_scenes
+
+Attack = Callable[[nn.Module, SceneBatch], AttackResult]
+GROUPS = ("", "motion/", "interaction/", "all_scenes/", "benign/", "benign/motion/", "benign/interaction/")
+SKIP_REASONS = tuple(SKIP_NAMES.values())
+COUNT_KEYS = ("scenes", "rows", "attacked", "changed", "agents", "motion/agents", "interaction/agents")
+
+# the paper's Table 1 columns; "{K}" is replaced by the number of samples
+TABLE1_COLUMNS = ("minADE_{K}", "minFDE_{K}", "MR_{K}", "ORR_{K}", "VR", "VR_unattacked")
+CHANGE_COLUMNS = (
+    "benign/minADE_{K}",
+    "minADE_{K}",
+    "minADE_{K}_change",
+    "benign/minFDE_{K}",
+    "minFDE_{K}",
+    "minFDE_{K}_change",
+)
+SPLIT_COLUMNS = tuple(
+    f"{g}{m}_{{K}}" for g in ("motion/", "interaction/") for m in ("minADE", "minFDE", "MR", "ORR")
+)
+STEPS_COLUMNS = ("MR_{K}", "MR_steps_{K}", "ORR_{K}", "ORR_steps_{K}")
+PER_HISTORY = ("VR", "VR_curvature", "VR_acceleration", "VR_unattacked", "deviation_mean", "deviation_max")
+REALISM_COLUMNS = PER_HISTORY + tuple(f"similarity/{name}" for name in SIMILARITIES)
+ALL_SCENES_COLUMNS = tuple(f"all_scenes/{m}_{{K}}" for m in ("minADE", "minFDE", "MR", "ORR"))
+COUNT_COLUMNS = (
+    "scenes",
+    "attacked",
+    "changed",
+    *(f"skipped/{r}" for r in SKIP_REASONS),
+    "agents",
+    "seconds",
+)
+PERCENT_PREFIXES = ("MR", "ORR", "VR")
+
+
+def evaluate_attacks(
+    predictor: nn.Module,
+    dataloader: Iterable[SceneBatch],
+    attacks: Mapping[str, Attack],
+    num_samples: int,
+    max_batches: int | None = None,
+    figures: int = 0,
+    figure_dir: Path | None = None,
+    tb_logger=None,
+    progress: bool = True,
+    *,
+    seed: int = 0,
+    figure_scenes: int = 4,
+    bounds: PhysicalBounds | None = None,
+    realism: Mapping | None = None,
+) -> dict[str, dict[str, float]]:
+    """Per attack name, the flat metrics of the module docstring, over the first `max_batches` batches.
+
+    `figures` PNGs per attack (first batches with an attacked scene, up to `figure_scenes` scenes each)
+    go to `figure_dir` and, like the metrics, to `tb_logger` (a Lightning TensorBoardLogger or a
+    SummaryWriter). `bounds` / `realism` (tol, iterations, factor) configure the violation rate.
+    """
+    if figures and figure_dir is None and tb_logger is None:
+        raise ValueError("figures > 0 needs a figure_dir or a tb_logger")
+    writer = getattr(tb_logger, "experiment", tb_logger)
+    results = {}
+    for name, attack in attacks.items():
+        results[name] = _evaluate_one(
+            name,
+            attack,
+            predictor,
+            dataloader,
+            num_samples,
+            max_batches,
+            figures,
+            figure_dir,
+            writer,
+            progress,
+            seed,
+            figure_scenes,
+            bounds or PhysicalBounds(),
+            dict(realism or {}),
+        )
+        print(summary_line(name, results[name], num_samples))
+        if writer is not None:
+            for key, value in results[name].items():
+                writer.add_scalar(f"robustness/{name}/{key}", value, 0)
+    return results
+
+
+@contextlib.contextmanager
+def _eval_mode(module: nn.Module) -> Iterator[None]:
+    modes = [(m, m.training) for m in module.modules()]
+    module.eval()
+    try:
+        yield
+    finally:
+        for m, mode in modes:
+            m.training = mode
+
+
+@contextlib.contextmanager
+def _bar(enabled: bool, description: str, total: int | None) -> Iterator[Callable[[], None]]:
+    if not enabled:
+        yield lambda: None
+        return
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns) as bar:
+        task = bar.add_task(description, total=total)
+        yield lambda: bar.advance(task)
+
+
+def _predict(predictor: nn.Module, batch: SceneBatch, k: int, seed: int) -> Tensor:
+    with isolate_rng(), torch.no_grad():
+        torch.manual_seed(seed)
+        return predictor(batch, num_samples=k).samples
+
+
+def _device(predictor: nn.Module) -> torch.device:
+    for tensor in (*predictor.parameters(), *predictor.buffers()):
+        return tensor.device
+    return torch.device("cpu")
+
+
+class _Tally:
+    """Running sums of one attack's metrics over batches."""
+
+    def __init__(self, k: int, bounds: PhysicalBounds, realism: dict) -> None:
+        self.k, self.bounds, self.realism = k, bounds, realism
+        self.metrics = {group: TrajectoryMetrics(k) for group in GROUPS}
+        self.sums: dict[str, float] = dict.fromkeys(COUNT_KEYS, 0.0)
+        self.sums.update({f"skipped/{r}": 0.0 for r in SKIP_REASONS})
+        self.histories = 0
+
+    def update(
+        self, clean: SceneBatch, result: AttackResult, benign: Tensor, adv: Tensor, frames: int, scenes: int
+    ) -> None:
+        """clean: the input rows of result.batch; benign / adv: samples on the (windowed) clean / adv rows."""
+        out = result.batch
+        n = out.num_agents
+        attacked = result.attacked
+        onehot = (torch.arange(n, device=out.device)[None] == result.adv_index[:, None]) & attacked[:, None]
+        masks = {"": attacked[:, None].expand(-1, n), "motion/": onehot}
+        masks["interaction/"] = masks[""] & ~onehot
+        windowed = consecutive_windows(out, frames) if frames > 1 else out
+        clean_windowed = consecutive_windows(clean, frames) if frames > 1 else clean
+        for group, mask in masks.items():
+            mask = mask.repeat(frames, 1)
+            self.metrics[group].update(adv, windowed, mask)
+            self.metrics[f"benign/{group}"].update(benign, clean_windowed, mask)
+        self.metrics["all_scenes/"].update(adv, windowed)
+        scored = out.pred_mask
+        self.sums["scenes"] += scenes
+        self.sums["rows"] += len(attacked)
+        self.sums["attacked"] += int(attacked.sum())
+        self.sums["agents"] += int((scored & masks[""]).sum()) * frames
+        self.sums["motion/agents"] += int((scored & masks["motion/"]).sum()) * frames
+        self.sums["interaction/agents"] += int((scored & masks["interaction/"]).sum()) * frames
+        for reason, count in result.skipped.items():
+            self._add(f"skipped/{reason}", count)
+        if attacked.any():
+            self._realism(clean, result)
+
+    def _realism(self, clean: SceneBatch, result: AttackResult) -> None:
+        rows = result.attacked.nonzero().flatten()
+        agents = result.adv_index[rows]
+        orig = clean.hist[rows, agents]  # [M, H, 2]
+        mask = clean.hist_mask[rows, agents]
+        adv = result.batch.hist[rows, agents]
+        changed = ((adv - orig).norm(dim=-1) * mask).amax(-1) > 0  # [M]
+        kwargs = {"bounds": self.bounds, **self.realism}
+        floor = violation_rate(orig, mask, clean.dt, **kwargs)
+        names = ("violation", "curvature_violation", "acceleration_violation")
+        violated = {name: floor[name].clone() for name in names}
+        if changed.any():
+            moved = violation_rate(adv[changed], mask[changed], clean.dt, **kwargs)
+            for name in names:
+                violated[name][changed] = moved[name]
+        for key, name in zip(("VR", "VR_curvature", "VR_acceleration"), names, strict=True):
+            self._add(key, float(violated[name].sum()))
+        self._add("VR_unattacked", float(floor["violation"].sum()))
+        mean_dev, max_dev = history_deviation(orig, adv, mask)
+        self._add("deviation_mean", float(mean_dev.sum()))
+        self._add("deviation_max", float(max_dev.sum()))
+        with np.errstate(invalid="ignore", divide="ignore"):  # PCM of degenerate curves: NaN, left out
+            similarity = curve_similarity(orig, adv, mask)
+        for name, values in similarity.items():
+            defined = ~np.isnan(values)
+            self._add(f"similarity/{name}", float(values[defined].sum()))
+            self._add(f"similarity/{name}#count", float(defined.sum()))
+        self.sums["changed"] += int(changed.sum())
+        self.histories += len(rows)
+
+    def _add(self, key: str, value: float) -> None:
+        self.sums[key] = self.sums.get(key, 0.0) + value
+
+    def compute(self) -> dict[str, float]:
+        k = self.k
+        out: dict[str, float] = {}
+        for group, metric in self.metrics.items():
+            out.update({f"{group}{name}": float(v) for name, v in metric.compute().items()})
+        for kind in ("minADE", "minFDE"):
+            key = f"{kind}_{k}"
+            if key in out and out[f"benign/{key}"] > 0:
+                out[f"{key}_change"] = out[key] / out[f"benign/{key}"] - 1
+        if self.histories:
+            for key in PER_HISTORY:
+                out[key] = self.sums[key] / self.histories
+            for name in SIMILARITIES:
+                count = self.sums[f"similarity/{name}#count"]
+                if count:
+                    out[f"similarity/{name}"] = self.sums[f"similarity/{name}"] / count
+        out.update({key: value for key, value in self.sums.items() if key in COUNT_KEYS})
+        out.update({key: value for key, value in self.sums.items() if key.startswith("skipped/")})
+        return out
+
+
+def _evaluate_one(
+    name: str,
+    attack: Attack,
+    predictor: nn.Module,
+    dataloader: Iterable[SceneBatch],
+    k: int,
+    max_batches: int | None,
+    figures: int,
+    figure_dir: Path | None,
+    writer,
+    progress: bool,
+    seed: int,
+    figure_scenes: int,
+    bounds: PhysicalBounds,
+    realism: dict,
+) -> dict[str, float]:
+    frames = getattr(attack, "num_frames", 1)
+    tally = _Tally(k, bounds, realism)
+    total = len(dataloader) if hasattr(dataloader, "__len__") else None
+    if max_batches is not None:
+        total = max_batches if total is None else min(total, max_batches)
+    device = _device(predictor)
+    made = 0
+    start = time.perf_counter()
+    with _eval_mode(predictor), _bar(progress, name, total) as advance:
+        for i, batch in enumerate(dataloader):
+            if total is not None and i >= total:
+                break
+            batch = batch.to(device)
+            if frames > 1 and batch.hist_len < frames + 1:
+                raise ValueError(
+                    f"attack {name!r} has num_frames={frames}: batches need >= {frames + 1} history "
+                    f"steps (H + num_frames - 1), got {batch.hist_len}"
+                )
+            result = attack(predictor, batch)
+            same_rows = len(result.scene_index) == batch.batch_size and bool(
+                (result.scene_index == torch.arange(batch.batch_size, device=device)).all()
+            )
+            clean = batch if same_rows else batch.index(result.scene_index)
+            clean_in = consecutive_windows(clean, frames) if frames > 1 else clean
+            adv_in = consecutive_windows(result.batch, frames) if frames > 1 else result.batch
+            benign = _predict(predictor, clean_in, k, seed + i)
+            adv = _predict(predictor, adv_in, k, seed + i)
+            tally.update(clean, result, benign, adv, frames, batch.batch_size)
+            if made < figures and bool(result.attacked.any()):
+                _figure(name, made, clean, result, benign, adv, frames, figure_scenes, figure_dir, writer)
+                made += 1
+            advance()
+    out = tally.compute()
+    out["seconds"] = time.perf_counter() - start
+    out["scenes_per_s"] = out["scenes"] / max(out["seconds"], 1e-9)
+    return out
+
+
+def _figure(
+    name: str,
+    index: int,
+    clean: SceneBatch,
+    result: AttackResult,
+    benign: Tensor,
+    adv: Tensor,
+    frames: int,
+    scenes: int,
+    figure_dir: Path | None,
+    writer,
+) -> None:
+    """Attacked scenes: map, histories (adversarial in purple, original dashed), ground truth, benign
+    (red) and adversarial (orange) predictions; for L_p > 1 the last window's predictions."""
+    rows = result.attacked.nonzero().flatten()[:scenes]
+    last = slice((frames - 1) * clean.batch_size, frames * clean.batch_size)
+    fig = plot_scenes(
+        clean.index(rows),
+        benign[last][rows],
+        scenes,
+        adv_samples=adv[last][rows],
+        adv_batch=result.batch.index(rows),
+        adv_index=result.adv_index[rows],
+        title=f"{name}: benign (red) vs adversarial (orange) predictions, adversarial history (purple)",
+    )
+    if figure_dir is not None:
+        Path(figure_dir).mkdir(parents=True, exist_ok=True)
+        fig.savefig(Path(figure_dir) / f"{name}_{index}.png", dpi=100)
+    if writer is not None:
+        writer.add_figure(f"robustness/{name}", fig, global_step=index, close=False)
+    plt.close(fig)
+
+
+def _samples_k(results: Mapping[str, Mapping[str, float]]) -> int | None:
+    for metrics in results.values():
+        for key in metrics:
+            found = re.fullmatch(r"minADE_(\d+)", key)
+            if found:
+                return int(found.group(1))
+    return None
+
+
+def format_value(key: str, value: float | None) -> str:
+    """Rates (MR, ORR, VR and their variants) in percent, counts as integers, the rest to 3 decimals."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    base = key.rsplit("/", 1)[-1]
+    if base.startswith(PERCENT_PREFIXES) or base.endswith("_change"):
+        return f"{100 * value:.1f} %"
+    if key in COUNT_KEYS or key.startswith("skipped/"):
+        return f"{int(round(value))}"
+    return f"{value:.3f}"
+
+
+def format_table(results: Mapping[str, Mapping[str, float]], columns: Iterable[str] = TABLE1_COLUMNS) -> str:
+    """Markdown table, one row per attack; "{K}" in a column name is the number of samples.
+
+    Columns that no attack has (e.g. ORR without maps) are left out; a missing value is "-".
+    """
+    k = _samples_k(results)
+    keys = []
+    for column in columns:
+        if "{K}" in column and k is None:
+            raise ValueError(f"column {column!r} needs minADE_<K> in the results to know K")
+        key = column.replace("{K}", str(k))
+        if any(key in metrics for metrics in results.values()):
+            keys.append(key)
+    lines = ["| attack | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
+    for name, metrics in results.items():
+        cells = [format_value(key, metrics.get(key)) for key in keys]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+REPORT_TABLES = (
+    ("Attacked scenes (the paper's Table 1 columns)", TABLE1_COLUMNS),
+    ("Change over the benign predictions of the same agents", CHANGE_COLUMNS),
+    ("Motion (adversarial agent) and Interaction (other scored agents)", SPLIT_COLUMNS),
+    ("Miss and off-road rates: devkit definitions and the AdvDO authors' per-step variants", STEPS_COLUMNS),
+    ("Realism of the adversarial histories", REALISM_COLUMNS),
+    ("Whole split (skipped scenes included, unchanged)", ALL_SCENES_COLUMNS),
+    ("Scenes", COUNT_COLUMNS),
+)
+
+
+def report(results: Mapping[str, Mapping[str, float]], title: str, notes: Iterable[str] = ()) -> str:
+    """robustness.md: a title, notes (one bullet each) and the tables of REPORT_TABLES."""
+    parts = [f"# {title}", ""]
+    parts += [f"- {note}" for note in notes]
+    for heading, columns in REPORT_TABLES:
+        parts += ["", f"## {heading}", "", format_table(results, columns)]
+    return "\n".join(parts) + "\n"
+
+
+def summary_line(name: str, metrics: Mapping[str, float], k: int) -> str:
+    """One console line per attack."""
+    parts = [f"{name}:"]
+    for key in (f"minADE_{k}", f"minFDE_{k}", f"MR_{k}", f"ORR_{k}"):
+        if key in metrics:
+            parts.append(f"{key} {format_value(key, metrics[key])}")
+    if f"minADE_{k}_change" in metrics:
+        parts.append(f"(ADE {format_value('_change', metrics[f'minADE_{k}_change'])} vs benign)")
+    for key in (f"motion/minADE_{k}", f"interaction/minADE_{k}", "VR", "VR_unattacked"):
+        if key in metrics:
+            parts.append(f"{key} {format_value(key, metrics[key])}")
+    parts.append(
+        f"| {int(metrics['attacked'])}/{int(metrics['scenes'])} scenes attacked, {metrics['seconds']:.1f} s"
+    )
+    return " ".join(parts)
