@@ -54,10 +54,11 @@ def bounded_fit(
 
     def lm_step(jac: Tensor, r: Tensor, lam: Tensor, free: Tensor) -> Tensor:
         jf = jac * free[:, None, :]
-        a = jf @ jf.transpose(1, 2) + lam[:, None, None] * torch.eye(jac.shape[1], dtype=jac.dtype)
+        eye = torch.eye(jac.shape[1], dtype=jac.dtype, device=jac.device)
+        a = jf @ jf.transpose(1, 2) + lam[:, None, None] * eye
         return -(jf.transpose(1, 2) @ torch.linalg.solve(a, r[..., None])).squeeze(-1)
 
-    lam = torch.full((m,), 1e-3, dtype=hist.dtype)
+    lam = torch.full((m,), 1e-3, dtype=hist.dtype, device=hist.device)
     with torch.no_grad():
         r = residual(z)
     cost = (r * r).sum(-1)

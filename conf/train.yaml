@@ -5,8 +5,8 @@ defaults:
   - data: synthetic
   - model: lstm
   - optim: adam
-  # training regime: benign | adversarial (with the attack below) | augment; see docs/robust_training.md
-  - regime: benign
+  # training regime: adversarial (the default run: Rob-ours) | benign | augment; docs/robust_training.md
+  - regime: adversarial
   # the training attack of regime=adversarial: advdo_opt_init (Rob-ours) | search (Rob-search)
   - attack: advdo_opt_init
   - trainer: default

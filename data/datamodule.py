@@ -11,6 +11,7 @@ import hashlib
 import inspect
 import json
 import logging
+import os
 import pickle
 from pathlib import Path
 from typing import Any, Protocol
@@ -75,8 +76,8 @@ def load_split(source: Source, split: str, cache_dir: str | Path | None) -> Scen
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         for stale in path.parent.glob(f"{source.name}-{split}-*.pkl"):
-            stale.unlink()
-        tmp = path.with_suffix(".tmp")
+            stale.unlink(missing_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # unique: DDP ranks may write at once
         with tmp.open("wb") as fh:
             pickle.dump((arrays, maps), fh, protocol=pickle.HIGHEST_PROTOCOL)
         tmp.replace(path)

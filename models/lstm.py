@@ -57,7 +57,9 @@ class LSTMPredictor(Predictor):
         vel = torch.where(observed & observed.roll(1, dims=2), vel, torch.zeros_like(vel))
         feats = torch.cat([hist, vel, observed.to(hist.dtype)], dim=-1)  # [B, N, H, 5]
         b, n, h, _ = feats.shape
-        _, (state, _) = self.encoder(torch.relu(self.input(feats.reshape(b * n, h, -1))))
+        # cuDNN RNNs cannot backpropagate in eval mode, which attacks need: use the native kernel then
+        with torch.backends.cudnn.flags(enabled=self.training):
+            _, (state, _) = self.encoder(torch.relu(self.input(feats.reshape(b * n, h, -1))))
         return state[-1].reshape(b, n, -1), frame
 
     def decode(self, context: Tensor, z: Tensor, frame: tuple[Tensor, Tensor, Tensor]) -> Tensor:

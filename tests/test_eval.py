@@ -6,8 +6,11 @@ import pytest
 import torch
 from hydra.utils import instantiate
 
-from advdo.attacks import NoAttack
+from advdo.attacks import NoAttack, Search
+from advdo.bounds import PhysicalBounds, physical_violated
 from eval import attack_file, evaluate, scored_loader
+from models.constant_velocity import ConstantVelocity
+from tests.factories import make_batch
 from tests.helpers import compose_config
 from train import train
 from trainers.metrics import TrajectoryMetrics
@@ -110,6 +113,24 @@ def test_format_table_percent_and_missing():
     assert table.splitlines()[0] == "| attack | minADE_5 | MR_5 |"
     assert "| a | 1.235 | 25.0 % |" in table and "| b | 2.000 | - |" in table
     assert format_value("skipped/too_few_scored", 3.0) == "3"
+
+
+def test_search_star_is_not_blocked_by_future_only_violations():
+    """A jump late in the (unchangeable) future must not stop search_star perturbing the history."""
+    batch = make_batch(4, 4, with_maps=False, seed=3)
+    fut = batch.fut.clone()
+    fut[:, :, 8:] += torch.tensor([0.0, 3.0])  # a 3 m sideways jump between future steps 7 and 8
+    jumped = batch.replace(fut=fut)
+    result = Search(bounds="physical")(ConstantVelocity(12, 5), jumped)
+    rows = torch.arange(4)
+    adv = result.adv_index.clamp(min=0)
+    track = torch.cat([jumped.hist[rows, adv], fut[rows, adv]], 1)
+    ones = torch.ones(track.shape[:2], dtype=torch.bool)
+    assert physical_violated(track, ones, 0.5, PhysicalBounds()).all()  # the whole track violates
+    assert not result.diagnostics["original_infeasible"].any()
+    assert (result.diagnostics["best_step"] > 0).all()
+    perturbed = torch.cat([result.batch.hist[rows, adv], fut[rows, adv]], 1)[:, :6]
+    assert not physical_violated(perturbed, ones[:, :6], 0.5, PhysicalBounds()).any()
 
 
 def test_constant_velocity_on_generator(tmp_path):

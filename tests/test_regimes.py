@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch import nn
 
-from advdo.attacks import AdvDO, Search
+from advdo.attacks import AdvDO, NoAttack, Search
 from advdo.augment import DirectionalAugment
 from data.batch import PEDESTRIAN
 from data.datamodule import datamodule_from_config
@@ -120,6 +120,15 @@ def test_clean_weight_and_adv_fraction():
     half.attacks_batch((0, 1, 0))
     assert torch.equal(torch.get_rng_state(), rng)
     assert derive_seed(0, 1, 2) != derive_seed(0, 2, 1)
+
+
+def test_val_attack_steps_apply_to_attacks_with_steps_only():
+    attack = AdvDO(steps=30)
+    regime = Benign(val_attacks={"none": NoAttack(), "advdo_opt_init": attack}, val_attack_steps=2)
+    assert regime.val_attacks["advdo_opt_init"].steps == 2 and attack.steps == 30  # a copy
+    assert isinstance(regime.val_attacks["none"], NoAttack)
+    assert regime.attacks_val_batch(0) and not Benign().attacks_val_batch(0)
+    assert not Benign(val_attacks={"a": attack}, val_batches=1).attacks_val_batch(1)
 
 
 def test_regime_errors():

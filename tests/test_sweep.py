@@ -14,6 +14,7 @@ METRIC = "val_adv/advdo_opt_init/minADE_5"
 
 
 def test_two_trial_optuna_sweep_writes_results_and_summary(tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_optuna_sweeper", reason="needs the sweep extra")
     sweep = tmp_path / "sweep"
     cmd = [
         sys.executable,

@@ -16,15 +16,27 @@ TINY = ["data.num_train=24", "data.num_val=8", "data.num_test=8", "data.batch_si
 
 @pytest.mark.parametrize("model", TRAINABLE)
 def test_fast_dev_run_per_model(model, tmp_path):
-    cfg = compose_config("train", [f"model={model}", "debug=fast_dev_run", *TINY], output_dir=tmp_path)
+    cfg = compose_config(
+        "train", [f"model={model}", "regime=benign", "debug=fast_dev_run", *TINY], output_dir=tmp_path
+    )
     metrics, _ = train(cfg)
     assert metrics["test/minADE_5"] > 0
     assert (tmp_path / "metrics.json").is_file()
 
 
+@pytest.mark.parametrize("model", ["agentformer_small", "trajectron"])
+def test_fast_dev_run_adversarial_training(model, tmp_path):
+    overrides = [f"model={model}", "regime.attack_steps=2", "debug=fast_dev_run", *TINY]
+    metrics, _ = train(compose_config("train", overrides, output_dir=tmp_path))
+    assert metrics["test/minADE_5"] > 0
+    assert any(k.startswith("test_adv/") for k in metrics)
+
+
 def test_dlow_stage_trains_on_a_stage1_checkpoint(tmp_path):
     stage1 = compose_config(
-        "train", ["model=agentformer_small", "trainer.max_epochs=1", *TINY], output_dir=tmp_path / "s1"
+        "train",
+        ["model=agentformer_small", "regime=benign", "trainer.max_epochs=1", *TINY],
+        output_dir=tmp_path / "s1",
     )
     train(stage1)
     ckpt = tmp_path / "s1" / "checkpoints" / "last.ckpt"
@@ -95,7 +107,15 @@ def test_constant_velocity_test_only_and_refuses_training(tmp_path):
 
 @pytest.mark.real_data
 def test_lstm_short_train_on_nuscenes_beats_constant_velocity(data_root, tmp_path):
-    data = ["data=nuscenes", f"data.root={data_root}", "data.test_split=val", "logger=none", "callbacks=none"]
+    data = [
+        "data=nuscenes",
+        f"data.root={data_root}",
+        "data.test_split=val",
+        "regime=benign",
+        "robustness.attacks=[]",
+        "logger=none",
+        "callbacks=none",
+    ]
     cv = compose_config(
         "train", ["model=constant_velocity", "train=false", *data], output_dir=tmp_path / "cv"
     )

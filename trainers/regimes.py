@@ -82,8 +82,8 @@ class Regime:
         val_batches: int | None = None,
         seed: int = 0,
     ) -> None:
-        self.val_attacks = {
-            name: with_steps(a, val_attack_steps, "regime.val_attack_steps")
+        self.val_attacks = {  # `none` has no steps
+            name: with_steps(a, val_attack_steps, "regime.val_attack_steps") if hasattr(a, "steps") else a
             for name, a in (val_attacks or {}).items()
         }
         if val_batches is not None and val_batches < 0:

@@ -168,9 +168,9 @@ def _device(predictor: nn.Module) -> torch.device:
 class _Tally:
     """Running sums of one attack's metrics over batches."""
 
-    def __init__(self, k: int, bounds: PhysicalBounds, realism: dict) -> None:
+    def __init__(self, k: int, bounds: PhysicalBounds, realism: dict, device: torch.device) -> None:
         self.k, self.bounds, self.realism = k, bounds, realism
-        self.metrics = {group: TrajectoryMetrics(k) for group in GROUPS}
+        self.metrics = {group: TrajectoryMetrics(k).to(device) for group in GROUPS}
         self.sums: dict[str, float] = dict.fromkeys(COUNT_KEYS, 0.0)
         self.sums.update({f"skipped/{r}": 0.0 for r in SKIP_REASONS})
         self.histories = 0
@@ -275,11 +275,11 @@ def _evaluate_one(
     realism: dict,
 ) -> dict[str, float]:
     frames = getattr(attack, "num_frames", 1)
-    tally = _Tally(k, bounds, realism)
+    device = _device(predictor)
+    tally = _Tally(k, bounds, realism, device)
     total = len(dataloader) if hasattr(dataloader, "__len__") else None
     if max_batches is not None:
         total = max_batches if total is None else min(total, max_batches)
-    device = _device(predictor)
     made = 0
     start = time.perf_counter()
     with _eval_mode(predictor), _bar(progress, name, total) as advance:
@@ -412,8 +412,9 @@ def summary_line(name: str, metrics: Mapping[str, float], k: int) -> str:
     for key in (f"minADE_{k}", f"minFDE_{k}", f"MR_{k}", f"ORR_{k}"):
         if key in metrics:
             parts.append(f"{key} {format_value(key, metrics[key])}")
-    if f"minADE_{k}_change" in metrics:
-        parts.append(f"(ADE {format_value('_change', metrics[f'minADE_{k}_change'])} vs benign)")
+    change = f"minADE_{k}_change"
+    if change in metrics:
+        parts.append(f"(ADE {format_value(change, metrics[change])} vs benign)")
     for key in (f"motion/minADE_{k}", f"interaction/minADE_{k}", "VR", "VR_unattacked"):
         if key in metrics:
             parts.append(f"{key} {format_value(key, metrics[key])}")

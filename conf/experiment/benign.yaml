@@ -6,5 +6,8 @@
 #   python -m benchmarks.table_c <multirun dir>                                   (the table)
 defaults:
   - override /regime: benign
+regime:
+  # validated under the same attacks as the robust regimes
+  val_attacks: [advdo_opt_init, search]
 label: Benign
 tags: [table_c, benign]

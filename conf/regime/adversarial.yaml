@@ -7,6 +7,8 @@ attack_steps: 10
 clean_weight: 0.0
 # share of training batches attacked (a seeded draw per batch, independent of the data order)
 adv_fraction: 1.0
+# conf/attack names run on every validation and test epoch (val_adv/<name>/..., test_adv/<name>/...),
+# with val_attack_steps PGD steps, on the first val_batches batches (null: all)
 val_attacks: [advdo_opt_init, search]
 val_attack_steps: 5
 val_batches: 8

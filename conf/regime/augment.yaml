@@ -20,6 +20,7 @@ augmenter:
     speed_max: 15.0
     curvature_rate_max: 0.05
     lateral_acc_max: 3.0
+# validation / test attacks as in regime/adversarial.yaml
 val_attacks: [advdo_opt_init, search]
 val_attack_steps: 5
 val_batches: 8
