@@ -10,7 +10,6 @@ computed once (the train split is loaded for that only) and cached as JSON under
 from __future__ import annotations
 
 import copy
-import hashlib
 import json
 import logging
 from pathlib import Path
@@ -25,9 +24,9 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from torch import nn
 from torch.utils.data import DataLoader
 
-from advdo.bounds import DatasetBounds, PhysicalBounds
+from advdo.bounds import PhysicalBounds
 from data.datamodule import datamodule_from_config
-from data.scenes import SceneDataset
+from trainers import regimes
 from trainers.module import load_predictor
 from trainers.robustness import evaluate_attacks, report
 
@@ -115,28 +114,10 @@ def build_predictor(cfg: DictConfig) -> nn.Module:
 
 
 def dataset_bounds(cfg: DictConfig) -> Path:
-    """JSON of the training split's DatasetBounds, computed once into paths.cache_dir (or the run dir)."""
+    """JSON of the training split's DatasetBounds, computed once into paths.cache_dir (or the run dir);
+    the same cache entry as training's (`trainers.regimes.dataset_bounds`)."""
     datamodule = datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=cfg.get("seed") or 0)
-    source = datamodule.source
-    files = [(str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in source.files("train")]
-    payload = {
-        "source": source.config(),
-        "files": files,
-        "max_train_records": cfg.data.get("max_train_records"),
-    }
-    key = hashlib.sha1(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:16]
-    folder = Path(cfg.paths.cache_dir or cfg.paths.output_dir).expanduser()
-    path = folder / f"bounds-{source.name}-train-{key}.json"
-
-    def batches() -> DataLoader:
-        log.info("computing dataset-statistics bounds of %s/train (once) -> %s", source.name, path)
-        ds = datamodule.dataset("train")
-        no_maps = SceneDataset(ds.arrays, ds.dt, None, ds.dense_dt, ds.dense_hist_steps, ds.name)
-        return DataLoader(no_maps, batch_size=256, collate_fn=no_maps.collate)
-
-    bounds = DatasetBounds.load_or_compute(path, batches, source=f"{source.name}/train")
-    log.info("dataset-statistics bounds %s", bounds)
-    return path
+    return regimes.dataset_bounds(datamodule, cfg.data, cfg.paths.cache_dir or cfg.paths.output_dir)
 
 
 def scored_loader(cfg: DictConfig, extra_history: int = 0) -> DataLoader:

@@ -214,9 +214,12 @@ def needs_stats(node: DictConfig) -> bool:
 
 
 def stats_path(data_cfg: DictConfig, cache_dir: str | Path) -> Path:
-    """Where the training split's DatasetBounds are cached, keyed by the data source config."""
+    """Where the training split's DatasetBounds are cached, keyed by the data source config and its train
+    files (path, size, mtime); train.py and eval.py share it."""
+    files = instantiate(data_cfg.source).files("train")
     keyed = {
         "source": OmegaConf.to_container(data_cfg.source, resolve=True),
+        "files": [(str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in files],
         "max_train_records": data_cfg.get("max_train_records"),
     }
     key = hashlib.sha1(json.dumps(keyed, sort_keys=True, default=str).encode()).hexdigest()[:12]
