@@ -4,6 +4,8 @@
 # Full size: model=agentformer (a GPU job). Learning rate retuned for 32 scenes per step (the original:
 # 1e-4, one scene per step, StepLR(10, 0.5) over 100 epochs).
 defaults:
+  # a training recipe: plain (benign) training; robust variants: experiment=rob_ours model=... data=...
+  - override /regime: benign
   - override /data: nuscenes
   - override /model: agentformer_small
 
@@ -19,3 +21,6 @@ trainer:
   max_epochs: 8
   gradient_clip_val: 1.0
 tags: [agentformer, nuscenes, map]
+# the end-of-run clean-vs-attacked table on the first batches of the test split only (30 PGD steps each)
+robustness:
+  max_batches: 10

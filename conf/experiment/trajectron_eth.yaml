@@ -3,6 +3,8 @@
 # The original: Adam lr 1e-3, decay 0.9999 per iteration, clip 1.0, batch 256, 100 epochs.
 # python train.py experiment=trajectron_eth data.fold=zara1
 defaults:
+  # a training recipe: plain (benign) training; robust variants: experiment=rob_ours model=... data=...
+  - override /regime: benign
   - override /data: eth_ucy
   - override /model: trajectron
   - override /optim: exponential
@@ -18,3 +20,6 @@ trainer:
   max_epochs: 100
   gradient_clip_val: 1.0
 tags: [trajectron, eth_ucy]
+# the end-of-run clean-vs-attacked table on the first batches of the test split only (30 PGD steps each)
+robustness:
+  max_batches: 10

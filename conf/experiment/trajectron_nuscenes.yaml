@@ -5,6 +5,8 @@
 # agents per step, close to the original's 256 nodes).
 # python train.py experiment=trajectron_nuscenes
 defaults:
+  # a training recipe: plain (benign) training; robust variants: experiment=rob_ours model=... data=...
+  - override /regime: benign
   - override /data: nuscenes
   - override /model: trajectron
   - override /optim: exponential
@@ -19,3 +21,6 @@ trainer:
   max_epochs: 20
   gradient_clip_val: 1.0
 tags: [trajectron, nuscenes, map]
+# the end-of-run clean-vs-attacked table on the first batches of the test split only (30 PGD steps each)
+robustness:
+  max_batches: 10
