@@ -23,6 +23,7 @@ from lightning.pytorch.callbacks import LearningRateMonitor
 from omegaconf import DictConfig, OmegaConf
 
 from data.datamodule import TrajectoryDataModule, datamodule_from_config
+from models.base import load_predictor_state
 from trainers.module import TrajectoryModule
 from trainers.regimes import build_attacks, build_regime, with_steps
 from trainers.robustness import evaluate_attacks, format_table, report
@@ -45,6 +46,22 @@ def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule | None = None
     )
 
 
+def init_weights(module: TrajectoryModule, path: str) -> None:
+    """Start from the predictor weights of a checkpoint (fine-tuning): optimiser, schedule and epoch count
+    start afresh, unlike resuming with ckpt_path. The architectures must match (config key init_ckpt)."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"init_ckpt={path!r}: no such checkpoint file")
+    state = load_predictor_state(path, key="init_ckpt")
+    try:
+        module.predictor.load_state_dict(state)
+    except RuntimeError as err:
+        raise ValueError(
+            f"init_ckpt={path!r} does not match the configured model "
+            f"({type(module.predictor).__name__}): {err}"
+        ) from err
+    log.info("initialised %s from %s", type(module.predictor).__name__, path)
+
+
 def build_trainer(cfg: DictConfig) -> L.Trainer:
     callbacks = [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None]
     loggers = [instantiate(c) for c in (cfg.get("logger") or {}).values() if c is not None]
@@ -61,6 +78,8 @@ def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
     output_dir.mkdir(parents=True, exist_ok=True)
     datamodule = datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=cfg.get("seed") or 0)
     module = build_module(cfg, datamodule)
+    if cfg.get("init_ckpt"):
+        init_weights(module, cfg.init_ckpt)
     trainer = build_trainer(cfg)
     if trainer.world_size > 1:
         # parse (and cache) every split here, before `fit` starts the other DDP ranks, so that they read

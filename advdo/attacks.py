@@ -13,8 +13,13 @@ Common behaviour:
 - One adversarial agent per scene, chosen by `agent` (`select_adversary`). Scenes with fewer than 2
   scored agents or without an eligible agent are left unchanged, flagged in `AttackResult.attacked` and
   counted in `AttackResult.skipped`.
-- Candidates per scene are the unmodified input and every iterate; the one with the lowest attack loss
-  is kept, so 0 steps (or an attack that never helps) returns the input batch exactly (heading included).
+- `iterate="best"` (evaluation, the default): candidates per scene are the unmodified input and every
+  iterate; the one with the lowest attack loss is kept, so 0 steps (or an attack that never helps)
+  returns the input batch exactly (heading included). `iterate="last"` (adversarial training, as in
+  Madry et al.'s PGD training): the final iterate is returned for every attacked scene and nothing is
+  scored beyond the K gradient steps, so K steps cost K forwards + K input-only backwards; its
+  diagnostics report the objective at the first and the last scored iterate (`objective_first`,
+  `objective_last_scored`) instead of `objective_benign` / `objective`.
 - The whole batch goes through the predictor once per step (one forward + one backward); gradients are
   taken with `torch.autograd.grad` w.r.t. the perturbation only while the predictor's parameters have
   requires_grad off, so parameter `.grad` is untouched. The predictor runs in eval mode; every module's
@@ -48,6 +53,7 @@ from data.batch import SceneBatch
 
 AGENT_CHOICES = ("closest", "first", "random", "each")
 MODES = ("opt_init", "opt_end")
+ITERATES = ("best", "last")
 
 # reasons a scene is not attacked (codes in AttackResult.diagnostics["skip_reason"])
 ATTACKED, TOO_FEW_SCORED, NO_ELIGIBLE_AGENT = 0, 1, 2
@@ -240,6 +246,14 @@ class _Scenes:
         ).amax(-1)
 
 
+def varying_agents(predictor: nn.Module, scenes: _Scenes) -> contextlib.AbstractContextManager:
+    """Tell the predictor that only the adversarial agents change (`Predictor.varying_agents`)."""
+    hook = getattr(predictor, "varying_agents", None)
+    if hook is None:
+        return contextlib.nullcontext()
+    return hook(scenes.base, scenes.onehot.repeat(scenes.num_frames, 1))
+
+
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise ValueError(f"attack.{name} must be one of {choices}, got {value!r}")
@@ -268,9 +282,11 @@ class AdvDO:
         recon_steps: int = 5,
         recon_lr: float = 0.02,
         bounds: PhysicalBounds | Mapping | None = None,
+        iterate: str = "best",
         seed: int = 0,
     ) -> None:
         _check_choice("mode", mode, MODES)
+        _check_choice("iterate", iterate, ITERATES)
         _check_choice("target", target, TARGETS)
         _check_choice("kind", kind, KINDS)
         _check_choice("agent", agent, AGENT_CHOICES)
@@ -289,7 +305,7 @@ class AdvDO:
         self.bounds = (
             PhysicalBounds(**bounds) if isinstance(bounds, Mapping) else (bounds or PhysicalBounds())
         )
-        self.seed = seed
+        self.iterate, self.seed = iterate, seed
 
     def integrate(self, anchor: Tensor, controls: Tensor, dt: float) -> Tensor:
         """Dense states from the fixed anchor state: forward (opt_init) or backward (opt_end)."""
@@ -299,7 +315,9 @@ class AdvDO:
 
     def __call__(self, predictor: nn.Module, batch: SceneBatch) -> AttackResult:
         with attack_mode(predictor, self.seed):
-            return self._run(predictor, batch)
+            scenes = _Scenes(batch, self.agent, self.min_speed, self.seed, self.num_frames)
+            with varying_agents(predictor, scenes):
+                return self._run(predictor, scenes)
 
     def _loss(
         self,
@@ -332,8 +350,8 @@ class AdvDO:
         )
         return torch.where(scenes.attacked, loss, torch.zeros_like(loss)), obj
 
-    def _run(self, predictor: nn.Module, batch: SceneBatch) -> AttackResult:
-        scenes = _Scenes(batch, self.agent, self.min_speed, self.seed, self.num_frames)
+    def _run(self, predictor: nn.Module, scenes: _Scenes) -> AttackResult:
+        batch = scenes.batch
         k = self.num_samples or getattr(predictor, "default_num_samples", 5)
         f = self.factor
         recon = reconstruct(
@@ -350,37 +368,51 @@ class AdvDO:
         dense_orig = recon.states[..., :2]
         anchor = recon.states[:, 0] if self.mode == "opt_init" else recon.states[:, -1]
         targets = scenes.targets(self.target)
-        # candidate 0: the unmodified input, scored with the reconstruction as its dense path
-        with torch.no_grad():
-            best_loss, best_obj = self._loss(
-                predictor, scenes, scenes.base, recon.states, recon.controls, dense_orig, dt, targets, k
-            )
-        benign_obj = best_obj
+        keep_best = self.iterate == "best"
+        if keep_best:  # candidate 0: the unmodified input, scored with the reconstruction as its dense path
+            with torch.no_grad():
+                best_loss, best_obj = self._loss(
+                    predictor, scenes, scenes.base, recon.states, recon.controls, dense_orig, dt, targets, k
+                )
+            benign_obj = best_obj
         controls = self.bounds.project(recon.controls)
         states = self.integrate(anchor, controls, dt)
         best_u, best_states = controls, states
         best_step = torch.zeros_like(scenes.adv_index)
         step = controls.new_tensor(self.step_size)
         active = scenes.attacked[:, None, None]
+        scored: list[Tensor] = []  # l_obj of each scored iterate (iterate="last")
         for i in range(self.steps + 1 if self.steps > 0 else 0):
-            u = controls.detach().requires_grad_(i < self.steps)
-            with torch.enable_grad() if i < self.steps else torch.no_grad():
+            final = i == self.steps
+            if final and not keep_best:
+                break
+            u = controls.detach().requires_grad_(not final)
+            with torch.enable_grad() if not final else torch.no_grad():
                 states = self.integrate(anchor, u, dt)
                 window_batch = scenes.with_adversary(states[:, ::f, :2], wrap_angle(states[:, ::f, 2]))
                 loss, obj = self._loss(predictor, scenes, window_batch, states, u, dense_orig, dt, targets, k)
-            with torch.no_grad():
-                better = (loss < best_loss) & scenes.attacked
-                best_loss = torch.where(better, loss, best_loss)
-                best_obj = torch.where(better, obj, best_obj)
-                best_step = torch.where(better, torch.full_like(best_step, i + 1), best_step)
-                best_u = torch.where(better[:, None, None], u, best_u)
-                best_states = torch.where(better[:, None, None], states, best_states)
-            if i == self.steps:
+            if keep_best:
+                with torch.no_grad():
+                    better = (loss < best_loss) & scenes.attacked
+                    best_loss = torch.where(better, loss, best_loss)
+                    best_obj = torch.where(better, obj, best_obj)
+                    best_step = torch.where(better, torch.full_like(best_step, i + 1), best_step)
+                    best_u = torch.where(better[:, None, None], u, best_u)
+                    best_states = torch.where(better[:, None, None], states, best_states)
+            else:
+                scored.append(obj.detach())
+            if final:
                 break
             (grad,) = torch.autograd.grad(loss.sum(), u)
             with torch.no_grad():
                 update = torch.where(active, step * torch.sign(grad), torch.zeros_like(grad))
                 controls = self.bounds.project(controls - update)
+        if not keep_best and self.steps > 0:  # the final iterate, unscored
+            best_u = controls
+            with torch.no_grad():
+                best_states = self.integrate(anchor, controls, dt)
+            # candidate numbering as for `best`: 0 the input, 1 + i the iterate after i sign steps
+            best_step = torch.where(scenes.attacked, torch.full_like(best_step, self.steps + 1), best_step)
         best_states, best_u = best_states.detach(), best_u.detach()
         changed = best_step > 0
         adv_hist = torch.where(changed[:, None, None], best_states[:, ::f, :2], scenes.adv_hist)
@@ -393,9 +425,17 @@ class AdvDO:
             scene_index=scenes.scene_index,
             diagnostics={
                 "skip_reason": scenes.reason,
-                "objective_benign": benign_obj.detach(),
-                "objective": best_obj.detach(),
-                "loss": best_loss.detach(),
+                **(
+                    {
+                        "objective_benign": benign_obj.detach(),
+                        "objective": best_obj.detach(),
+                        "loss": best_loss.detach(),
+                    }
+                    if keep_best
+                    else {"objective_first": scored[0], "objective_last_scored": scored[-1]}
+                    if scored
+                    else {}
+                ),
                 "best_step": best_step,
                 "fit_error": recon.fit_error,
                 "deviation_mean": mean_dev,
@@ -456,9 +496,11 @@ class Search:
         num_samples: int | None = None,
         stats: DatasetBounds | str | Path | None = None,
         physical: PhysicalBounds | Mapping | None = None,
+        iterate: str = "best",
         seed: int = 0,
     ) -> None:
         _check_choice("bounds", bounds, ("stats", "physical"))
+        _check_choice("iterate", iterate, ITERATES)
         _check_choice("target", target, TARGETS)
         _check_choice("kind", kind, KINDS)
         _check_choice("agent", agent, AGENT_CHOICES)
@@ -477,7 +519,7 @@ class Search:
         )
         self.steps, self.step_size, self.max_offset, self.shrink = steps, step_size, max_offset, shrink
         self.target, self.kind, self.agent, self.min_speed = target, kind, agent, min_speed
-        self.num_samples, self.seed = num_samples, seed
+        self.num_samples, self.iterate, self.seed = num_samples, iterate, seed
 
     def violated(self, track: Tensor, mask: Tensor, dt: float) -> Tensor:
         if self.bounds == "stats":
@@ -492,7 +534,9 @@ class Search:
 
     def __call__(self, predictor: nn.Module, batch: SceneBatch) -> AttackResult:
         with attack_mode(predictor, self.seed):
-            return self._run(predictor, batch)
+            scenes = _Scenes(batch, self.agent, self.min_speed, self.seed, 1)
+            with varying_agents(predictor, scenes):
+                return self._run(predictor, scenes)
 
     def _constrain(self, scenes: _Scenes, delta: Tensor, dt: float) -> Tensor:
         """Largest scale s in {1, 1 - shrink, ..., 0} per scene whose perturbed track holds the bounds."""
@@ -508,8 +552,8 @@ class Search:
         first = torch.argmax(ok.to(torch.int8), dim=1)  # first (largest) scale that holds
         return scales[first]
 
-    def _run(self, predictor: nn.Module, batch: SceneBatch) -> AttackResult:
-        scenes = _Scenes(batch, self.agent, self.min_speed, self.seed, 1)
+    def _run(self, predictor: nn.Module, scenes: _Scenes) -> AttackResult:
+        batch = scenes.batch
         k = self.num_samples or getattr(predictor, "default_num_samples", 5)
         targets = scenes.targets(self.target)
         orig, mask = scenes.adv_hist, scenes.adv_mask
@@ -524,21 +568,28 @@ class Search:
 
         infeasible = self.violated(*self.checked_track(scenes), batch.dt) & scenes.attacked
         # candidate i is the perturbation after i steps; candidate 0 (no offset) is the input itself
+        keep_best = self.iterate == "best"
         delta = torch.zeros_like(orig)
         best_delta, best_step = delta, torch.zeros_like(scenes.adv_index)
+        scored: list[Tensor] = []  # l_obj of each scored iterate
         for i in range(self.steps + 1):
-            d = delta.detach().requires_grad_(i < self.steps)
-            with torch.enable_grad() if i < self.steps else torch.no_grad():
+            final = i == self.steps
+            if final and not keep_best and self.steps > 0:
+                break
+            d = delta.detach().requires_grad_(not final)
+            with torch.enable_grad() if not final else torch.no_grad():
                 loss, obj = evaluate(d)
+            scored.append(obj.detach())
             if i == 0:
-                best_loss, best_obj, benign_obj = loss.detach(), obj.detach(), obj.detach()
-            with torch.no_grad():
-                better = (loss < best_loss) & scenes.attacked
-                best_loss = torch.where(better, loss, best_loss)
-                best_obj = torch.where(better, obj, best_obj)
-                best_delta = torch.where(better[:, None, None], delta, best_delta)
-                best_step = torch.where(better, torch.full_like(best_step, i), best_step)
-            if i == self.steps:
+                best_loss, best_obj = loss.detach(), obj.detach()
+            if keep_best:
+                with torch.no_grad():
+                    better = (loss < best_loss) & scenes.attacked
+                    best_loss = torch.where(better, loss, best_loss)
+                    best_obj = torch.where(better, obj, best_obj)
+                    best_delta = torch.where(better[:, None, None], delta, best_delta)
+                    best_step = torch.where(better, torch.full_like(best_step, i), best_step)
+            if final:
                 break
             (grad,) = torch.autograd.grad(loss.sum(), d)
             with torch.no_grad():
@@ -546,6 +597,10 @@ class Search:
                 norm = delta.norm(dim=-1, keepdim=True)
                 delta = delta * torch.clamp(self.max_offset / norm.clamp(min=1e-12), max=1.0)
                 delta = delta * self._constrain(scenes, delta, batch.dt)[:, None, None]
+        if not keep_best and self.steps > 0:  # the final iterate, unscored
+            best_delta = delta
+            moved = (delta != 0).any(-1).any(-1)
+            best_step = torch.where(moved, torch.full_like(best_step, self.steps), best_step)
         changed = best_step > 0
         adv_hist = orig + best_delta
         adv_heading = torch.where(
@@ -559,9 +614,11 @@ class Search:
             scene_index=scenes.scene_index,
             diagnostics={
                 "skip_reason": scenes.reason,
-                "objective_benign": benign_obj.detach(),
-                "objective": best_obj.detach(),
-                "loss": best_loss.detach(),
+                **(
+                    {"objective_benign": scored[0], "objective": best_obj, "loss": best_loss}
+                    if keep_best
+                    else {"objective_first": scored[0], "objective_last_scored": scored[-1]}
+                ),
                 "best_step": best_step,
                 "original_infeasible": infeasible,
                 "deviation_mean": mean_dev,

@@ -28,6 +28,8 @@ train: true
 test: true
 # resume a run (train=true) or evaluate a checkpoint (train=false): <run dir>/checkpoints/last.ckpt
 ckpt_path: null
+# fine-tune: start from this checkpoint's predictor weights (fresh optimiser, schedule and epochs)
+init_ckpt: null
 # the value train.py returns, for sweeps (a key of metrics.json)
 optimized_metric: val/minADE_5
 # after testing: the test split under these conf/attack attacks (robustness.md / .json in the run dir,

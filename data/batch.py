@@ -100,6 +100,22 @@ class RasterMap:
         out = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
         return out.reshape(bsz, 3, n, size_px, size_px).permute(0, 2, 1, 3, 4)
 
+    def select_patches(self, centers: Tensor, headings: Tensor, select: Tensor, **crop) -> Tensor:
+        """`patches` of the selected agents only: select [B, N] bool -> [S, 3, P, P], S = select.sum(), in
+        the order of `select.nonzero()` (row-major); cropping only these is what saves the time."""
+        counts = select.sum(1)  # [B]
+        width = int(counts.max()) if counts.numel() else 0
+        size_px = crop.get("size_px", 100)
+        if width == 0:
+            return centers.new_zeros(0, self.image.shape[1], size_px, size_px)
+        # per scene, the selected agents first (ascending index), then the rest
+        order = torch.argsort((~select).to(torch.int8), dim=1, stable=True)[:, :width]  # [B, width]
+        valid = torch.arange(width, device=select.device)[None] < counts[:, None]
+        picked = self.patches(
+            centers.gather(1, order[..., None].expand(-1, -1, 2)), headings.gather(1, order), **crop
+        )  # [B, width, 3, P, P]
+        return picked[valid]
+
     def index(self, idx: Tensor | slice | list[int]) -> RasterMap:
         return dataclasses.replace(self, image=self.image[idx], corner=self.corner[idx], size=self.size[idx])
 

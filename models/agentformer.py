@@ -19,7 +19,9 @@ by `traj_scale` (10, as in the original); velocities are per-step differences in
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -27,7 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from data.batch import SceneBatch
-from models.base import Prediction, Predictor
+from models.base import FixedMapCodes, Prediction, Predictor
 
 
 def _heads(x: Tensor, nhead: int) -> Tensor:
@@ -284,6 +286,7 @@ class AgentFormer(Predictor):
         self.rotate_scenes = rotate_scenes
         self.ar_detach = ar_detach
         self.map_patch_px = map_patch_px
+        self._fixed_map: FixedMapCodes | None = None
 
         static_dim = (2 if use_heading else 0) + (map_dim if use_map else 0)
         self.map_cnn = MapCNN(map_patch_px, map_dim) if use_map else None
@@ -336,12 +339,40 @@ class AgentFormer(Predictor):
         if self.map_cnn is not None:
             if batch.maps is None:
                 raise ValueError("model.use_map=true but the batch has no maps (data.has_maps=false?)")
-            patches = batch.maps.patches(batch.current, batch.heading[:, :, -1], size_px=self.map_patch_px)
-            code = pos.new_zeros(*mask.shape, self.map_cnn.fc.out_features)
-            code = code.index_put((mask,), self.map_cnn(patches[mask]))
-            static.append(code)
+            static.append(self._map_codes(batch, mask))
         static_t = torch.cat(static, dim=-1) if static else pos.new_zeros(*mask.shape, 0)
         return pos, heading, static_t, origin
+
+    def _map_codes(self, batch: SceneBatch, mask: Tensor) -> Tensor:
+        """Map CNN codes [B, N, map_dim] of the agents in `mask` (0 elsewhere), from patches cropped at each
+        agent's current position and heading. Under `varying_agents` only the varying agents' patches
+        are cropped and encoded; the others' codes were computed on entry (they cannot have changed)."""
+        fixed = self._fixed_map
+        if fixed is not None and fixed.usable_for(batch, self.training):
+            todo = mask & fixed.varying
+            codes = torch.where(mask[..., None], fixed.codes.to(batch.hist.dtype), 0.0)
+        else:
+            todo = mask
+            codes = batch.hist.new_zeros(*mask.shape, self.map_cnn.fc.out_features)
+        patches = batch.maps.select_patches(
+            batch.current, batch.heading[:, :, -1], todo, size_px=self.map_patch_px
+        )
+        return codes.index_put(todo.nonzero(as_tuple=True), self.map_cnn(patches))
+
+    @contextlib.contextmanager
+    def varying_agents(self, batch: SceneBatch, varying: Tensor) -> Iterator[None]:
+        """Encode the map once for the agents that stay fixed (`Predictor.varying_agents`): the map CNN is
+        most of the small preset's forward, and an attack moves one agent per scene."""
+        if self.map_cnn is None or batch.maps is None or self.training:
+            yield
+            return
+        with torch.no_grad():
+            codes = self._map_codes(batch, batch.agent_mask)
+        self._fixed_map = FixedMapCodes(batch.maps.image, codes, varying & batch.agent_mask)
+        try:
+            yield
+        finally:
+            self._fixed_map = None
 
     def future_targets(self, batch: SceneBatch, origin: Tensor, theta: Tensor | None) -> Tensor:
         """Scene-normalised (and rotated) ground-truth future [B, N, T, 2]."""

@@ -3,12 +3,30 @@
 from __future__ import annotations
 
 import abc
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
 from data.batch import SceneBatch
+
+
+@dataclass(frozen=True)
+class FixedMapCodes:
+    """Map codes of a batch's agents, valid while only `varying` agents change (`Predictor.varying_agents`).
+
+    Usable for a batch only if it carries the same map image (identity) and agent layout.
+    """
+
+    image: Tensor  # the batch's map image (identity checked: a different map disables the codes)
+    codes: Tensor  # [B, N, map_dim], computed without grad
+    varying: Tensor  # [B, N] agents whose codes are recomputed on every call
+
+    def usable_for(self, batch: SceneBatch, training: bool) -> bool:
+        same_layout = self.codes.shape[:2] == batch.agent_mask.shape
+        return not training and batch.maps is not None and self.image is batch.maps.image and same_layout
 
 
 @dataclass(frozen=True)
@@ -35,6 +53,14 @@ class Predictor(nn.Module, abc.ABC):
         raise NotImplementedError(
             f"{type(self).__name__} has no training loss (it has no parameters); run it with train=false"
         )
+
+    @contextlib.contextmanager
+    def varying_agents(self, batch: SceneBatch, varying: Tensor) -> Iterator[None]:
+        """A promise for the calls inside: every batch has `batch`'s shape, maps and masks, and only the
+        agents in `varying` [B, N] differ from it (the others keep its values, constant w.r.t. anything
+        differentiated). A model may precompute what depends on the other agents alone (AgentFormer: their
+        map codes). Attacks make this promise; the default ignores it."""
+        yield
 
     @property
     def trainable(self) -> bool:
@@ -76,3 +102,14 @@ def observed_velocity(batch: SceneBatch) -> Tensor:
     valid = (batch.hist_mask[:, :, 1:] & batch.hist_mask[:, :, :-1]).unsqueeze(-1)
     vel = torch.where(valid, diff, torch.zeros_like(diff))
     return torch.cat([torch.zeros_like(vel[:, :, :1]), vel], dim=2)
+
+
+def load_predictor_state(path: str, key: str = "model.predictor_ckpt") -> dict[str, Tensor]:
+    """The `predictor.<name>` entries of a Lightning checkpoint, prefix stripped; `key` names the config key
+    in errors."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    state = ckpt.get("state_dict", ckpt)
+    out = {k[len("predictor.") :]: v for k, v in state.items() if k.startswith("predictor.")}
+    if not out:
+        raise ValueError(f"{key}={path!r} holds no 'predictor.*' weights (a TrajectoryModule checkpoint?)")
+    return out

@@ -9,7 +9,8 @@ best-of-K reconstruction (weight 5). This is the model the AdvDO paper attacks.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import contextlib
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import torch
@@ -23,7 +24,7 @@ from models.agentformer import (
     per_scene_mean,
     scene_average,
 )
-from models.base import Prediction, Predictor
+from models.base import Prediction, Predictor, load_predictor_state
 
 
 def stage1_architecture(path: str) -> dict[str, Any]:
@@ -37,18 +38,6 @@ def stage1_architecture(path: str) -> dict[str, Any]:
             "give its architecture as model.predictor"
         )
     return config
-
-
-def load_predictor_state(path: str) -> dict[str, Tensor]:
-    """The `predictor.<name>` entries of a Lightning checkpoint, prefix stripped."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    state = ckpt.get("state_dict", ckpt)
-    out = {k[len("predictor.") :]: v for k, v in state.items() if k.startswith("predictor.")}
-    if not out:
-        raise ValueError(
-            f"model.predictor_ckpt={path!r} holds no 'predictor.*' weights (a stage-1 checkpoint?)"
-        )
-    return out
 
 
 class AgentFormerDLow(Predictor):
@@ -103,6 +92,12 @@ class AgentFormerDLow(Predictor):
         super().train(mode)
         self.predictor.eval()
         return self
+
+    @contextlib.contextmanager
+    def varying_agents(self, batch: SceneBatch, varying: Tensor) -> Iterator[None]:
+        """The frozen predictor's precomputation (its map codes) applies unchanged."""
+        with self.predictor.varying_agents(batch, varying):
+            yield
 
     def param_groups(self, lr: float) -> list[dict]:
         return [{"params": [p for p in self.parameters() if p.requires_grad], "lr": lr}]

@@ -26,14 +26,16 @@ around iteration 400 (`iteration` buffer, advanced by `loss()` in training).
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from data.batch import PEDESTRIAN, VEHICLE, SceneBatch
-from models.base import Prediction, Predictor, observed_velocity
+from models.base import FixedMapCodes, Prediction, Predictor, observed_velocity
 
 TYPE_CODES = {"VEHICLE": VEHICLE, "PEDESTRIAN": PEDESTRIAN}
 
@@ -315,7 +317,7 @@ class NodeTypeModel(nn.Module):
         influence = self.attention(torch.stack(edge_codes, dim=1), history)  # [M, 32]
         parts = [influence, history]
         if self.map_encoder is not None:
-            parts.append(self.map_encoder(node["patches"]))
+            parts.append(node["map"])  # the map encoder's codes (Trajectron._map_codes)
         return torch.cat(parts, dim=-1)
 
     def encode_future(self, node: dict[str, Tensor], future: Tensor, future_mask: Tensor) -> Tensor:
@@ -444,6 +446,7 @@ class Trajectron(Predictor):
         self.kl_weight, self.kl_crossover = kl_weight, kl_crossover
         self.models = nn.ModuleDict({t: NodeTypeModel(t, node_types, use_map, fut_len) for t in node_types})
         self.register_buffer("iteration", torch.zeros((), dtype=torch.long))
+        self._fixed_maps: dict[str, FixedMapCodes] = {}
 
     # --- schedules and optimiser groups --------------------------------------------------------------------
 
@@ -533,13 +536,50 @@ class Trajectron(Predictor):
             node[f"neighbours_{u}"] = nbr.reshape(b * n, h, -1)[rows]
             node[f"has_{u}"] = (adj.sum(-1) > 0).reshape(-1)[rows]
         if self.models[node_type].map_encoder is not None:
-            patches = batch.maps.patches(current, batch.heading[:, :, -1])  # [B, N, 3, P, P]
-            node["patches"] = patches.reshape(b * n, *patches.shape[2:])[rows]
+            node["map"] = self._map_codes(batch, node_type).reshape(b * n, -1)[rows]
         return node
+
+    def _map_codes(self, batch: SceneBatch, node_type: str) -> Tensor:
+        """Map encoder codes [B, N, 32] of the type's agents present now (0 elsewhere), from patches cropped
+        at each agent's current position and heading. Under `varying_agents` only the varying agents'
+        patches are cropped and encoded; the others' codes were computed on entry."""
+        encoder = self.models[node_type].map_encoder
+        keep = self._present(batch, node_type)
+        fixed = self._fixed_maps.get(node_type)
+        if fixed is not None and fixed.usable_for(batch, self.training):
+            todo = keep & fixed.varying
+            codes = torch.where(keep[..., None], fixed.codes.to(batch.hist.dtype), 0.0)
+        else:
+            todo = keep
+            codes = batch.hist.new_zeros(*keep.shape, ENC_DIM)
+        patches = batch.maps.select_patches(batch.current, batch.heading[:, :, -1], todo)
+        return codes.index_put(todo.nonzero(as_tuple=True), encoder(patches))
+
+    @contextlib.contextmanager
+    def varying_agents(self, batch: SceneBatch, varying: Tensor) -> Iterator[None]:
+        """Encode the map once for the agents that stay fixed (`Predictor.varying_agents`): patch cropping
+        and the map CNN are about three quarters of a forward with maps, and an attack moves one agent."""
+        if not self.use_map or batch.maps is None or self.training:
+            yield
+            return
+        with torch.no_grad():
+            for node_type, model in self.models.items():
+                if model.map_encoder is not None:
+                    keep = self._present(batch, node_type)
+                    codes = self._map_codes(batch, node_type)
+                    self._fixed_maps[node_type] = FixedMapCodes(batch.maps.image, codes, varying & keep)
+        try:
+            yield
+        finally:
+            self._fixed_maps = {}
+
+    def _present(self, batch: SceneBatch, node_type: str) -> Tensor:
+        """[B, N] real agents of one type observed at the current frame."""
+        return batch.agent_mask & batch.hist_mask[:, :, -1] & (batch.agent_type == TYPE_CODES[node_type])
 
     def _rows(self, batch: SceneBatch, node_type: str, extra: Tensor | None = None) -> Tensor:
         """Flat indices of real agents of one type observed at the current frame (and `extra`)."""
-        keep = batch.agent_mask & batch.hist_mask[:, :, -1] & (batch.agent_type == TYPE_CODES[node_type])
+        keep = self._present(batch, node_type)
         if extra is not None:
             keep = keep & extra
         return keep.reshape(-1).nonzero().squeeze(-1)

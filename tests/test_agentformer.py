@@ -260,3 +260,51 @@ def test_dlow_requires_checkpoint() -> None:
     dlow = AgentFormerDLow(predictor={**TINY, "use_map": False}, num_samples=3, qnet_mlp=[16])
     with pytest.raises(ValueError, match="model.predictor_ckpt"):
         dlow(make_batch(1, with_maps=False, fut_len=6))
+
+
+def test_varying_agents_reuses_fixed_map_codes_exactly() -> None:
+    """Inside `varying_agents` only the varying agents' map patches are encoded; predictions and the
+    gradient w.r.t. a varying agent's history equal the full computation."""
+    batch = make_batch(3, agents_per_scene=[4, 2, 3], hist_len=4, fut_len=6, seed=2)
+    model = tiny().eval()
+    z = fixed_z(batch, 3, TINY["z_dim"])
+    varying = torch.zeros_like(batch.agent_mask)
+    varying[:, 1] = True
+    shift = torch.zeros_like(batch.hist)
+    shift[:, 1] = 0.7  # the varying agent moves (and so does its map crop)
+    calls = []
+    model.map_cnn.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+
+    def run() -> tuple[torch.Tensor, torch.Tensor]:
+        hist = (batch.hist + shift).requires_grad_(True)
+        out = model(batch.replace(hist=hist), z=z).samples
+        return out.detach(), torch.autograd.grad(out.square().sum(), hist)[0]
+
+    full_out, full_grad = run()
+    assert calls == [int(batch.agent_mask.sum())]
+    with model.varying_agents(batch, varying):
+        assert calls[-1] == int(batch.agent_mask.sum())  # the fixed agents' codes, once on entry
+        fast_out, fast_grad = run()
+        assert calls[-1] == 3  # one varying agent per scene
+        other_map = batch.replace(maps=batch.maps.index(slice(None)))
+        model(other_map, z=z)
+        assert calls[-1] == int(batch.agent_mask.sum())  # another map: the promise does not apply
+    # equal up to float32 summation order (the conv runs on 3 patches instead of 9)
+    torch.testing.assert_close(fast_out, full_out, atol=1e-4, rtol=0)
+    torch.testing.assert_close(fast_grad[:, 1], full_grad[:, 1], atol=1e-4, rtol=1e-4)
+    assert model._fixed_map is None
+
+
+def test_attacks_give_the_same_result_with_and_without_fixed_map_codes(monkeypatch) -> None:
+    from advdo.attacks import AdvDO, Search
+    from models.base import Predictor
+
+    batch = make_batch(4, 5, hist_len=4, fut_len=6, seed=1)
+    model = tiny(num_samples=3)
+    for attack in (AdvDO(steps=3), Search(bounds="physical", steps=3)):
+        fast = attack(model, batch)
+        with monkeypatch.context() as m:
+            m.setattr(AgentFormer, "varying_agents", Predictor.varying_agents)
+            slow = attack(model, batch)
+        torch.testing.assert_close(fast.batch.hist, slow.batch.hist, atol=1e-5, rtol=0)
+        assert torch.equal(fast.diagnostics["best_step"], slow.diagnostics["best_step"])

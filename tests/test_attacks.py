@@ -104,6 +104,47 @@ def test_one_batched_forward_per_step():
     assert model.calls == [(6, 4)] * (4 + 1)
 
 
+def test_last_iterate_scores_only_the_gradient_steps():
+    batch = make_batch(6, 5, with_maps=False)
+    model = Counting(TinyPredictor())
+    AdvDO(steps=4, iterate="last")(model, batch)
+    assert model.calls == [(6, 4)] * 4
+    model.calls.clear()
+    Search(bounds="physical", steps=4, iterate="last")(model, batch)
+    assert model.calls == [(6, 4)] * 4
+
+
+@pytest.mark.parametrize("mode", ["opt_init", "opt_end"])
+def test_last_iterate_is_the_final_pgd_iterate(mode):
+    """`last` returns iterate K itself: K sign steps from the best attack's path at K - 1 steps."""
+    batch = make_batch(5, 5, with_maps=False, seed=3)
+    model = ConstantVelocity(12, 5)
+    last = AdvDO(mode=mode, steps=4, iterate="last")(model, batch)
+    assert (last.diagnostics["best_step"][last.attacked] == 5).all()  # 0: input, 1 + i: after i steps
+    f = 5
+    rows = torch.arange(5)[last.attacked]
+    adv = last.adv_index[last.attacked]
+    assert torch.allclose(last.batch.hist[rows, adv], last.dense_states[last.attacked, ::f, :2])
+    controls = last.dense_controls[last.attacked]
+    bounds = AdvDO().bounds
+    assert torch.equal(bounds.project(controls), controls)
+    moved = (last.batch.hist[rows, adv] - batch.hist[rows, adv]).norm(dim=-1).amax(-1)
+    assert (moved > 1e-3).all()
+    assert {"objective_first", "objective_last_scored"} <= last.diagnostics.keys()
+    assert "objective_benign" not in last.diagnostics
+
+
+def test_last_iterate_follows_the_same_path_as_best():
+    """With one step both variants take the same sign step; `best` keeps it only where it helps."""
+    batch = make_batch(5, 5, with_maps=False, seed=4)
+    model = ConstantVelocity(12, 5)
+    last = AdvDO(steps=1, iterate="last")(model, batch)
+    best = AdvDO(steps=1, iterate="best")(model, batch)
+    kept = best.diagnostics["best_step"] == 2  # the iterate after one sign step
+    assert kept.any()
+    assert torch.allclose(best.batch.hist[kept], last.batch.hist[kept])
+
+
 @pytest.mark.parametrize("make", ATTACKS)
 def test_batched_equals_per_scene(make):
     batch = make_batch(4, 5, with_maps=False, seed=2)

@@ -76,3 +76,16 @@ def test_to_moves_every_tensor():
     batch = make_batch().to("cpu")
     assert batch.maps.image.device.type == "cpu"
     assert batch.hist.device.type == "cpu"
+
+
+def test_select_patches_equal_the_full_crops_of_the_selected_agents():
+    batch = make_batch(3, 4, with_maps=True, seed=1)
+    heading = batch.heading[:, :, -1]
+    select = torch.tensor(
+        [[True, False, True, False], [False, False, False, False], [False, True, True, True]]
+    )
+    full = batch.maps.patches(batch.current, heading, size_px=20)
+    picked = batch.maps.select_patches(batch.current, heading, select, size_px=20)
+    assert torch.equal(picked, full[select])
+    none = batch.maps.select_patches(batch.current, heading, torch.zeros_like(select), size_px=20)
+    assert none.shape == (0, 3, 20, 20)

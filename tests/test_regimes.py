@@ -131,7 +131,22 @@ def test_val_attack_steps_apply_to_attacks_with_steps_only():
     assert not Benign(val_attacks={"a": attack}, val_batches=1).attacks_val_batch(1)
 
 
+def test_training_attack_returns_the_last_iterate_unless_told():
+    attack = AdvDO(steps=30)
+    regime = Adversarial(attack, attack_steps=3)
+    assert regime.attack.iterate == "last" and attack.iterate == "best"  # a copy
+    assert Adversarial(attack, attack_iterate=None).attack.iterate == "best"
+    assert Adversarial(Search(bounds="physical"), attack_iterate="best").attack.iterate == "best"
+    predictor = Deterministic()
+    result = regime.attack(predictor, make_batch(4, 5))
+    assert (result.diagnostics["best_step"][result.attacked] == 4).all()
+
+
 def test_regime_errors():
+    with pytest.raises(ValueError, match="regime.attack_iterate"):
+        Adversarial(AdvDO(), attack_iterate="first")
+    with pytest.raises(ValueError, match="regime.attack_iterate=last.*no iterate option"):
+        Adversarial(NoAttack())
     with pytest.raises(ValueError, match="regime.clean_weight"):
         Adversarial(AdvDO(), clean_weight=2.0)
     with pytest.raises(ValueError, match="regime.attack_steps"):

@@ -94,6 +94,45 @@ def test_resume_from_last_checkpoint_continues_training(tmp_path):
     assert state["epoch"] == 0
 
 
+def test_init_ckpt_fine_tunes_from_weights_with_a_fresh_schedule(tmp_path):
+    common = ["data.num_train=32", "data.num_val=8", "data.num_test=8", "data.batch_size=16", "logger=none"]
+    common += ["regime=benign", "robustness.attacks=[]"]
+    _, objs = train(compose_config("train", ["trainer.max_epochs=1", *common], output_dir=tmp_path / "a"))
+    trained = {k: v.clone() for k, v in objs["module"].predictor.state_dict().items()}
+    last = tmp_path / "a" / "checkpoints" / "last.ckpt"
+    tuned = compose_config(
+        "train",
+        ["trainer.max_epochs=1", f"init_ckpt={last}", "train=false", *common],
+        output_dir=tmp_path / "b",
+    )
+    _, objs = train(tuned)
+    state = objs["module"].predictor.state_dict()
+    assert all(torch.equal(state[k], v) for k, v in trained.items())
+    fresh = compose_config("train", ["train=false", *common], output_dir=tmp_path / "c")
+    _, objs = train(fresh)
+    assert not all(torch.equal(objs["module"].predictor.state_dict()[k], v) for k, v in trained.items())
+    _, objs = train(
+        compose_config(
+            "train", ["trainer.max_epochs=1", f"init_ckpt={last}", *common], output_dir=tmp_path / "d"
+        )
+    )
+    assert objs["trainer"].current_epoch == 1  # one fresh epoch, not a resumed run
+
+
+def test_init_ckpt_errors_name_the_key(tmp_path):
+    common = ["data.num_train=16", "data.num_val=8", "data.num_test=8", "logger=none", "regime=benign"]
+    with pytest.raises(FileNotFoundError, match="init_ckpt="):
+        train(compose_config("train", ["init_ckpt=/no/such.ckpt", *common], output_dir=tmp_path / "a"))
+    _, _ = train(
+        compose_config(
+            "train", ["trainer.max_epochs=1", "robustness.attacks=[]", *common], output_dir=tmp_path / "b"
+        )
+    )
+    other = ["model=agentformer_small", f"init_ckpt={tmp_path / 'b' / 'checkpoints' / 'last.ckpt'}", *common]
+    with pytest.raises(ValueError, match="init_ckpt=.*does not match"):
+        train(compose_config("train", other, output_dir=tmp_path / "c"))
+
+
 def test_constant_velocity_test_only_and_refuses_training(tmp_path):
     cfg = compose_config("train", ["model=constant_velocity", "train=false", *TINY], output_dir=tmp_path)
     metrics, _ = train(cfg)

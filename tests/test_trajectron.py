@@ -400,3 +400,30 @@ def test_config_instantiates_an_eth_ucy_model() -> None:
     model.eval()
     with torch.no_grad():
         assert model(batch).samples.shape == (2, batch.num_agents, 20, 12, 2)
+
+
+def test_varying_agents_reuses_fixed_map_codes_exactly() -> None:
+    """Inside `varying_agents` only the varying vehicles' patches are encoded; the most-likely
+    predictions and the gradient w.r.t. a varying agent's history equal the full computation."""
+    batch = mixed_batch()
+    model = small_model().eval()
+    varying = torch.zeros_like(batch.agent_mask)
+    varying[:, 0] = True  # vehicles (agent 0 of each scene)
+    shift = torch.zeros_like(batch.hist)
+    shift[:, 0] = 0.5
+    calls = []
+    model.models["VEHICLE"].map_encoder.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+
+    def run() -> tuple[torch.Tensor, torch.Tensor]:
+        hist = (batch.hist + shift).requires_grad_(True)
+        out = model(batch.replace(hist=hist), mode="most_likely").samples
+        return out.detach(), torch.autograd.grad(out.square().sum(), hist)[0]
+
+    full_out, full_grad = run()
+    vehicles = calls[-1]
+    with model.varying_agents(batch, varying):
+        fast_out, fast_grad = run()
+        assert calls[-1] == int((varying & model._present(batch, "VEHICLE")).sum()) < vehicles
+    torch.testing.assert_close(fast_out, full_out, atol=1e-4, rtol=0)
+    torch.testing.assert_close(fast_grad[:, 0], full_grad[:, 0], atol=1e-4, rtol=1e-4)
+    assert model._fixed_maps == {}

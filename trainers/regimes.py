@@ -3,7 +3,9 @@
 - `Benign`: the predictor's own loss.
 - `Adversarial` (Rob-ours with `attack=advdo_opt_init`, Rob-search with `attack=search`): the batch is
   attacked first (the attack puts the predictor in eval mode, freezes its parameters, isolates the RNG,
-  takes `torch.autograd.grad` w.r.t. the perturbation only and restores everything), then the loss is
+  takes `torch.autograd.grad` w.r.t. the perturbation only and restores everything; by default it
+  returns its final iterate, `attack_iterate=last`, which spares the scoring forwards that best-iterate
+  selection needs), then the loss is
   taken on the detached adversarial batch, optionally mixed with the clean loss (`clean_weight`).
   Which batches are attacked (`adv_fraction`) is drawn from a generator seeded by the batch's position,
   never from the global RNG.
@@ -70,6 +72,19 @@ def with_steps(attack: Attack, steps: int | None, key: str) -> Attack:
     return out
 
 
+def with_iterate(attack: Attack, iterate: str | None, key: str) -> Attack:
+    """A copy of `attack` returning its `best` or `last` iterate (None: unchanged)."""
+    if iterate is None:
+        return attack
+    if not hasattr(attack, "iterate"):
+        raise ValueError(f"{key}={iterate}, but attack {type(attack).__name__} has no iterate option")
+    if iterate not in ("best", "last"):
+        raise ValueError(f"{key} must be best, last or null, got {iterate!r}")
+    out = copy.copy(attack)
+    out.iterate = iterate
+    return out
+
+
 class Regime:
     """Benign training; the base of the other regimes (validation attacks, seeds)."""
 
@@ -113,6 +128,7 @@ class Adversarial(Regime):
         self,
         attack: Attack,
         attack_steps: int | None = None,
+        attack_iterate: str | None = "last",
         clean_weight: float = 0.0,
         adv_fraction: float = 1.0,
         **common,
@@ -122,7 +138,9 @@ class Adversarial(Regime):
             raise ValueError(f"regime.clean_weight must be in [0, 1], got {clean_weight}")
         if not 0.0 <= adv_fraction <= 1.0:
             raise ValueError(f"regime.adv_fraction must be in [0, 1], got {adv_fraction}")
-        self.attack = with_steps(attack, attack_steps, "regime.attack_steps")
+        self.attack = with_iterate(
+            with_steps(attack, attack_steps, "regime.attack_steps"), attack_iterate, "regime.attack_iterate"
+        )
         self.clean_weight, self.adv_fraction = clean_weight, adv_fraction
 
     def attacks_batch(self, key: StepKey) -> bool:
@@ -183,8 +201,10 @@ def attack_summary(result: AttackResult) -> dict[str, float]:
     n = max(int(attacked.sum()), 1)
     out = {"attacked_scenes": float(attacked.float().mean()) if attacked.numel() else 0.0}
     d = result.diagnostics
-    if "objective" in d and "objective_benign" in d:
-        out["objective_gain"] = float(((d["objective"] - d["objective_benign"]) * attacked).sum()) / n
+    # best iterate: gain over the input; last iterate: gain from the first to the last scored iterate
+    for end, start in (("objective", "objective_benign"), ("objective_last_scored", "objective_first")):
+        if end in d and start in d:
+            out["objective_gain"] = float(((d[end] - d[start]) * attacked).sum()) / n
     if "deviation_mean" in d:
         out["deviation"] = float((d["deviation_mean"] * attacked).sum()) / n
     return out

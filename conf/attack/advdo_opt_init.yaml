@@ -24,4 +24,5 @@ bounds:
   speed_max: 15.0
   curvature_rate_max: 0.05
   lateral_acc_max: 3.0
+iterate: best        # best: lowest attack loss over the input and every iterate | last: final iterate
 seed: 0

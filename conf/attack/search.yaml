@@ -12,4 +12,5 @@ kind: ade
 agent: closest
 min_speed: 1.0
 num_samples: ${data.num_samples}
+iterate: best        # best: lowest attack loss over the input and every iterate | last: final iterate
 seed: 0

@@ -14,4 +14,5 @@ physical:
   acc_min: -4.0
   acc_max: 2.0
   curvature_max: 0.2
+iterate: best        # best: lowest attack loss over the input and every iterate | last: final iterate
 seed: 0

@@ -23,4 +23,4 @@ trainer:
 tags: [trajectron, nuscenes, map]
 # the end-of-run clean-vs-attacked table on the first batches of the test split only (30 PGD steps each)
 robustness:
-  max_batches: 10
+  max_batches: 4

@@ -3,6 +3,10 @@
 _target_: trainers.regimes.Adversarial
 # PGD steps of the training attack (overrides attack.steps; null: the attack's own, 30)
 attack_steps: 10
+# which iterate trains the model: last (Madry-style PGD training: K forwards + K input-only backwards)
+# or best (the evaluation setting: the input and every iterate scored, two extra forwards); null: the
+# attack's own (attack.iterate)
+attack_iterate: last
 # loss = (1 - clean_weight) * loss(adversarial batch) + clean_weight * loss(clean batch)
 clean_weight: 0.0
 # share of training batches attacked (a seeded draw per batch, independent of the data order)
