@@ -479,7 +479,8 @@ class Search:
     finite-difference terms that involve a history point are checked: terms wholly in the future cannot
     change, and on real tracks they often exceed the data-rate physical bounds (annotation noise), which
     would block the search for most agents. The heading follows the perturbed motion direction
-    (unchanged input -> unchanged heading).
+    (unchanged input -> unchanged heading). `fixed_current` keeps the current position and heading (the
+    like-for-like comparison with Opt-end, which fixes the current state).
     """
 
     def __init__(
@@ -497,6 +498,7 @@ class Search:
         stats: DatasetBounds | str | Path | None = None,
         physical: PhysicalBounds | Mapping | None = None,
         iterate: str = "best",
+        fixed_current: bool = False,
         seed: int = 0,
     ) -> None:
         _check_choice("bounds", bounds, ("stats", "physical"))
@@ -520,6 +522,14 @@ class Search:
         self.steps, self.step_size, self.max_offset, self.shrink = steps, step_size, max_offset, shrink
         self.target, self.kind, self.agent, self.min_speed = target, kind, agent, min_speed
         self.num_samples, self.iterate, self.seed = num_samples, iterate, seed
+        self.fixed_current = fixed_current
+
+    def follow(self, orig: Tensor, hist: Tensor, heading: Tensor) -> Tensor:
+        """The perturbed history's heading; with `fixed_current` the current one stays annotated."""
+        out = _heading_follow(orig, hist, heading)
+        if self.fixed_current:
+            out = torch.cat([out[:, :-1], heading[:, -1:]], dim=1)
+        return out
 
     def violated(self, track: Tensor, mask: Tensor, dt: float) -> Tensor:
         if self.bounds == "stats":
@@ -557,11 +567,14 @@ class Search:
         k = self.num_samples or getattr(predictor, "default_num_samples", 5)
         targets = scenes.targets(self.target)
         orig, mask = scenes.adv_hist, scenes.adv_mask
-        obs = (mask & scenes.attacked[:, None])[..., None]
+        movable = mask.clone()
+        if self.fixed_current:
+            movable[:, -1] = False
+        obs = (movable & scenes.attacked[:, None])[..., None]
 
         def evaluate(delta: Tensor) -> tuple[Tensor, Tensor]:
             hist = orig + delta
-            heading = _heading_follow(orig, hist, scenes.adv_heading)
+            heading = self.follow(orig, hist, scenes.adv_heading)
             wb = scenes.with_adversary(hist, heading)
             obj = l_obj(predictor(wb, num_samples=k).samples, wb.fut, wb.fut_mask, targets, self.kind)
             return -obj, obj
@@ -604,7 +617,7 @@ class Search:
         changed = best_step > 0
         adv_hist = orig + best_delta
         adv_heading = torch.where(
-            changed[:, None], _heading_follow(orig, adv_hist, scenes.adv_heading), scenes.adv_heading
+            changed[:, None], self.follow(orig, adv_hist, scenes.adv_heading), scenes.adv_heading
         )
         mean_dev, max_dev = scenes.deviation(adv_hist)
         return AttackResult(

@@ -156,7 +156,9 @@ class TrajectoryDataModule(L.LightningDataModule):
             "num_workers": self.num_workers,
             "persistent_workers": self.num_workers > 0,
         }
-        if self.bucket_by_agents:
+        if self.bucket_by_agents and split == "train":
+            # training only: bucketed eval batches would put the smallest scenes first, so the first
+            # batches (`max_batches`, validation attacks, figures) would not be a sample of the split
             sampler = BucketBatchSampler(ds.arrays.num_agents, size, shuffle=shuffle, seed=self.seed)
             return DataLoader(ds, batch_sampler=sampler, **common)
         return DataLoader(ds, batch_size=size, shuffle=shuffle, **common)

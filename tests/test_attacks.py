@@ -361,3 +361,16 @@ def test_fuzz_edge_cases():
             assert (c >= bounds.lower(c) - 1e-6).all() and (c <= bounds.upper(c) + 1e-6).all()
         search = Search(bounds="physical", steps=3)(model, batch)
         assert torch.isfinite(search.batch.hist).all() and torch.isfinite(search.batch.heading).all()
+
+
+def test_search_with_fixed_current_keeps_the_current_state():
+    batch = make_batch(5, 5, with_maps=False, seed=6)
+    result = Search(bounds="physical", steps=5, fixed_current=True)(ConstantVelocity(12, 5), batch)
+    rows = torch.arange(5)
+    adv = result.adv_index.clamp(min=0)
+    changed = result.diagnostics["best_step"] > 0
+    assert changed.any()
+    new, old = result.batch.hist[rows, adv], batch.hist[rows, adv]
+    assert torch.equal(new[:, -1], old[:, -1])
+    assert torch.equal(result.batch.heading[rows, adv, -1], batch.heading[rows, adv, -1])
+    assert (new[changed, :-1] != old[changed, :-1]).any()

@@ -2,11 +2,13 @@
 
 import numpy as np
 import pytest
+import torch
 
-from data.datamodule import TrajectoryDataModule, load_split, subset
+from data.datamodule import TrajectoryDataModule, datamodule_from_config, load_split, subset
 from data.nuscenes import NuScenesSource
 from data.scenes import BucketBatchSampler
 from data.tables import DataError
+from tests.helpers import compose_config
 from tests.test_nuscenes import ROW, _good_rows, _write_scene
 
 
@@ -71,3 +73,17 @@ def test_subset_is_seeded_and_smaller(tmp_path):
     assert len(a) == 5 and np.array_equal(a.arrays.frame, b.arrays.frame)
     assert subset(ds, None) is ds
     assert not np.array_equal(subset(ds, 5, seed=2).arrays.frame, a.arrays.frame)
+
+
+def test_only_the_train_loader_is_bucketed():
+    """Bucketed eval loaders would serve the smallest scenes first: `max_batches` would be biased."""
+    cfg = compose_config(
+        "train", ["data.num_train=64", "data.num_val=64", "data.num_test=64", "data.bucket_by_agents=true"]
+    )
+    dm = datamodule_from_config(cfg.data, None)
+    assert isinstance(dm.train_dataloader().batch_sampler, BucketBatchSampler)
+    val = dm.dataset("val")
+    first = next(iter(dm.val_dataloader()))
+    expected = val.collate([val[i] for i in range(cfg.data.eval_batch_size)])
+    assert torch.equal(first.hist, expected.hist)  # file order, not smallest scenes first
+    assert not isinstance(dm.test_dataloader().batch_sampler, BucketBatchSampler)

@@ -13,4 +13,5 @@ agent: closest
 min_speed: 1.0
 num_samples: ${data.num_samples}
 iterate: best        # best: lowest attack loss over the input and every iterate | last: final iterate
+fixed_current: false # true: the current position and heading stay (like Opt-end)
 seed: 0

@@ -15,4 +15,5 @@ physical:
   acc_max: 2.0
   curvature_max: 0.2
 iterate: best        # best: lowest attack loss over the input and every iterate | last: final iterate
+fixed_current: false # true: the current position and heading stay (like Opt-end)
 seed: 0

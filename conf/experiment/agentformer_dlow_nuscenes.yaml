@@ -9,5 +9,4 @@ defaults:
 
 trainer:
   max_epochs: 4
-  check_val_every_n_epoch: 1
 tags: [agentformer, dlow, nuscenes, map]

@@ -24,7 +24,6 @@ optim:
 trainer:
   max_epochs: 10
   gradient_clip_val: 1.0
-  check_val_every_n_epoch: 2
 tags: [agentformer, nuscenes, map]
 # the end-of-run clean-vs-attacked table on the first batches of the test split only (30 PGD steps each)
 robustness:
