@@ -139,7 +139,11 @@ class DatasetBounds:
                 if bool(valid.any()):
                     maxima[name] = max(maxima[name], float(value.abs()[valid].max()))
         if dt is None or tracks == 0:
-            raise ValueError("DatasetBounds.from_batches: no vehicle tracks in the given batches")
+            raise ValueError(
+                f"DatasetBounds.from_batches: no vehicle tracks in {source or 'the given batches'}; the "
+                "search attack's bounds are vehicle statistics (Zhang et al.), so a pedestrian-only "
+                "dataset (ETH/UCY) cannot run attack=search: use search_star (physical bounds) instead"
+            )
         return cls(**maxima, dt=dt, num_tracks=tracks, source=source)
 
     def save(self, path: str | Path) -> None:

@@ -43,6 +43,19 @@ class RasterMap:
             self, image=self.image.to(device), corner=self.corner.to(device), size=self.size.to(device)
         )
 
+    def float_image(self, dtype: torch.dtype) -> Tensor:
+        """The image as `dtype` in [0, 1], converted once per map object: converting a batch of uint8
+        crops costs more than sampling the patches, and an attack samples them at every step."""
+        cached = self.__dict__.get("_float_image")
+        stale = cached is None or cached.dtype != dtype or cached.device != self.image.device
+        # a tensor made under inference_mode cannot be saved for a later backward (attacks)
+        if stale or (cached.is_inference() and not torch.is_inference_mode_enabled()):
+            cached = self.image.to(dtype)
+            if self.image.dtype == torch.uint8:
+                cached = cached / 255.0
+            object.__setattr__(self, "_float_image", cached)  # a cache, not a field: frozen stays true
+        return cached
+
     def pixel_coords(self, points: Tensor) -> Tensor:
         """Scene-frame points [B, ..., 2] -> fractional (row, col) pixel coordinates [B, ..., 2]."""
         corner = self.corner.view(self.corner.shape[0], *([1] * (points.dim() - 2)), 2)
@@ -94,9 +107,7 @@ class RasterMap:
         grid = torch.stack(
             [2 * rc[..., 1] / max(cols - 1, 1) - 1, 2 * rc[..., 0] / max(rows - 1, 1) - 1], dim=-1
         ).reshape(bsz, n * size_px, size_px, 2)
-        image = self.image.to(centers.dtype)
-        if self.image.dtype == torch.uint8:
-            image = image / 255.0
+        image = self.float_image(centers.dtype)
         out = F.grid_sample(image, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
         return out.reshape(bsz, 3, n, size_px, size_px).permute(0, 2, 1, 3, 4)
 

@@ -89,3 +89,21 @@ def test_select_patches_equal_the_full_crops_of_the_selected_agents():
     assert torch.equal(picked, full[select])
     none = batch.maps.select_patches(batch.current, heading, torch.zeros_like(select), size_px=20)
     assert none.shape == (0, 3, 20, 20)
+
+
+def test_float_image_is_converted_once_per_map_and_not_shared_by_copies():
+    maps = make_batch(2, 3, with_maps=True).maps
+    first = maps.float_image(torch.float32)
+    assert first is maps.float_image(torch.float32)
+    assert torch.equal(first, maps.image.float() / 255.0)
+    assert maps.float_image(torch.float64).dtype == torch.float64
+    assert torch.equal(maps.index([1]).float_image(torch.float32), first[1:])
+
+
+def test_float_image_made_under_inference_mode_is_not_reused_for_autograd():
+    batch = make_batch(1, 2, with_maps=True)
+    with torch.inference_mode():
+        batch.maps.patches(batch.current, batch.heading[:, :, -1], size_px=10)
+    centers = batch.current.clone().requires_grad_(True)
+    batch.maps.patches(centers, batch.heading[:, :, -1], size_px=10).sum().backward()
+    assert centers.grad is not None

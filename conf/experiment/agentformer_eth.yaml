@@ -7,6 +7,13 @@ defaults:
   - override /data: eth_ucy
   - override /model: agentformer_small
 
+# Memory: attention is B x K x (N x T)^2 per layer, and the univ scenes (in every fold's training split
+# but univ's, and in univ's test split) hold up to 57 pedestrians: 32 such scenes x 20 samples exceed a
+# 24 GB machine. Buckets of similar agent counts and 8 scenes per batch keep the largest batch at a few GB.
+data:
+  batch_size: 8
+  eval_batch_size: 8
+  bucket_by_agents: true
 model:
   use_heading: false
   use_map: false
@@ -21,4 +28,6 @@ trainer:
 tags: [agentformer, eth_ucy]
 # the end-of-run clean-vs-attacked table on the first batches of the test split only (30 PGD steps each)
 robustness:
+  # no `search`: its dataset-statistics bounds are vehicle statistics and ETH/UCY has pedestrians only
+  attacks: [none, search_star, advdo_opt_init]
   max_batches: 10

@@ -22,4 +22,6 @@ trainer:
 tags: [trajectron, eth_ucy]
 # the end-of-run clean-vs-attacked table on the first batches of the test split only (30 PGD steps each)
 robustness:
+  # no `search`: its dataset-statistics bounds are vehicle statistics and ETH/UCY has pedestrians only
+  attacks: [none, search_star, advdo_opt_init]
   max_batches: 10

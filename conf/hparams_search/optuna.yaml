@@ -8,7 +8,7 @@ defaults:
   - override /regime: adversarial
   - override /hydra/sweeper: optuna
 
-optimized_metric: val_adv/advdo_opt_init/minADE_5
+optimized_metric: val_adv/advdo_opt_init/minADE_${data.num_samples}
 
 hydra:
   mode: MULTIRUN
