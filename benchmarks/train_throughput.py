@@ -1,6 +1,6 @@
 """AgentFormer training throughput: B scenes per step vs one scene per step, same model, one run; JSON.
 
-python -m benchmarks.train_throughput [--preset small|full] [--batch 32] [--steps 2]
+python -m benchmarks.train_throughput [--preset small|full] [--batch 32] [--steps 2] [--no-map]
 
 Both regimes run full training steps (stage-1 loss with K prior samples + the posterior sample, backward,
 Adam step) on the same B synthetic scenes (tests.factories.make_batch, 3-6 vehicles each, maps on). The
@@ -36,13 +36,16 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--steps", type=int, default=2, help="timed passes over the B scenes per regime")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    parser.add_argument(
+        "--map", action=argparse.BooleanOptionalAction, default=True, help="the map branch (nuScenes w/ map)"
+    )
     args = parser.parse_args()
 
     torch.manual_seed(0)
-    model = AgentFormer(use_map=True, **PRESETS[args.preset]).to(args.device).train()
+    model = AgentFormer(use_map=args.map, **PRESETS[args.preset]).to(args.device).train()
     opt = torch.optim.Adam(model.parameters(), lr=1e-4)
     counts = [3 + (b % 4) for b in range(args.batch)]
-    batch = make_batch(args.batch, agents_per_scene=counts).to(args.device)
+    batch = make_batch(args.batch, agents_per_scene=counts, with_maps=args.map).to(args.device)
     scenes = [one_scene(batch, b) for b in range(args.batch)]
     sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
 
@@ -69,7 +72,7 @@ def main() -> None:
                 "benchmark": "agentformer_train_throughput",
                 "preset": args.preset,
                 "parameters": sum(p.numel() for p in model.parameters()),
-                "use_map": True,
+                "use_map": args.map,
                 "num_samples": model.default_num_samples,
                 "batch_scenes": args.batch,
                 "agents_per_scene": f"{min(counts)}-{max(counts)}",
