@@ -254,6 +254,21 @@ def varying_agents(predictor: nn.Module, scenes: _Scenes) -> contextlib.Abstract
     return hook(scenes.base, scenes.onehot.repeat(scenes.num_frames, 1))
 
 
+def _objectives(
+    scored: list[Tensor],
+    benign: Tensor | None = None,
+    best: Tensor | None = None,
+    loss: Tensor | None = None,
+) -> dict[str, Tensor]:
+    """Objective diagnostics: of the input and the kept candidate (iterate=best: pass benign, best and
+    loss), else of the first and the last scored iterate (iterate=last; none when nothing was scored)."""
+    if best is not None:
+        return {"objective_benign": benign.detach(), "objective": best.detach(), "loss": loss.detach()}
+    if not scored:
+        return {}
+    return {"objective_first": scored[0], "objective_last_scored": scored[-1]}
+
+
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise ValueError(f"attack.{name} must be one of {choices}, got {value!r}")
@@ -426,15 +441,7 @@ class AdvDO:
             diagnostics={
                 "skip_reason": scenes.reason,
                 **(
-                    {
-                        "objective_benign": benign_obj.detach(),
-                        "objective": best_obj.detach(),
-                        "loss": best_loss.detach(),
-                    }
-                    if keep_best
-                    else {"objective_first": scored[0], "objective_last_scored": scored[-1]}
-                    if scored
-                    else {}
+                    _objectives(scored, benign_obj, best_obj, best_loss) if keep_best else _objectives(scored)
                 ),
                 "best_step": best_step,
                 "fit_error": recon.fit_error,
@@ -627,11 +634,7 @@ class Search:
             scene_index=scenes.scene_index,
             diagnostics={
                 "skip_reason": scenes.reason,
-                **(
-                    {"objective_benign": scored[0], "objective": best_obj, "loss": best_loss}
-                    if keep_best
-                    else {"objective_first": scored[0], "objective_last_scored": scored[-1]}
-                ),
+                **(_objectives(scored, scored[0], best_obj, best_loss) if keep_best else _objectives(scored)),
                 "best_step": best_step,
                 "original_infeasible": infeasible,
                 "deviation_mean": mean_dev,

@@ -29,7 +29,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from data.batch import SceneBatch
-from models.base import FixedMapCodes, Prediction, Predictor
+from models.base import FixedMapCodes, Prediction, Predictor, encode_map
 
 
 def _heads(x: Tensor, nhead: int) -> Tensor:
@@ -344,20 +344,11 @@ class AgentFormer(Predictor):
         return pos, heading, static_t, origin
 
     def _map_codes(self, batch: SceneBatch, mask: Tensor) -> Tensor:
-        """Map CNN codes [B, N, map_dim] of the agents in `mask` (0 elsewhere), from patches cropped at each
-        agent's current position and heading. Under `varying_agents` only the varying agents' patches
-        are cropped and encoded; the others' codes were computed on entry (they cannot have changed)."""
-        fixed = self._fixed_map
-        if fixed is not None and fixed.usable_for(batch, self.training):
-            todo = mask & fixed.varying
-            codes = torch.where(mask[..., None], fixed.codes.to(batch.hist.dtype), 0.0)
-        else:
-            todo = mask
-            codes = batch.hist.new_zeros(*mask.shape, self.map_cnn.fc.out_features)
-        patches = batch.maps.select_patches(
-            batch.current, batch.heading[:, :, -1], todo, size_px=self.map_patch_px
+        """Map CNN codes [B, N, map_dim] of the agents in `mask` (0 elsewhere; `encode_map`)."""
+        out_dim = self.map_cnn.fc.out_features
+        return encode_map(
+            batch, mask, self.map_cnn, out_dim, self._fixed_map, self.training, size_px=self.map_patch_px
         )
-        return codes.index_put(todo.nonzero(as_tuple=True), self.map_cnn(patches))
 
     @contextlib.contextmanager
     def varying_agents(self, batch: SceneBatch, varying: Tensor) -> Iterator[None]:

@@ -29,6 +29,28 @@ class FixedMapCodes:
         return not training and batch.maps is not None and self.image is batch.maps.image and same_layout
 
 
+def encode_map(
+    batch: SceneBatch,
+    mask: Tensor,
+    encoder: nn.Module,
+    out_dim: int,
+    fixed: FixedMapCodes | None,
+    training: bool,
+    **crop,
+) -> Tensor:
+    """`encoder` codes [B, N, out_dim] of the agents in `mask` (0 elsewhere), from patches cropped at each
+    agent's current position and heading. With usable `fixed` codes (`Predictor.varying_agents`) only
+    the varying agents are cropped and encoded; the others' codes were computed on entry."""
+    if fixed is not None and fixed.usable_for(batch, training):
+        todo = mask & fixed.varying
+        codes = torch.where(mask[..., None], fixed.codes.to(batch.hist.dtype), 0.0)
+    else:
+        todo = mask
+        codes = batch.hist.new_zeros(*mask.shape, out_dim)
+    patches = batch.maps.select_patches(batch.current, batch.heading[:, :, -1], todo, **crop)
+    return codes.index_put(todo.nonzero(as_tuple=True), encoder(patches))
+
+
 @dataclass(frozen=True)
 class Prediction:
     samples: Tensor  # [B, N, K, T, 2], same frame and units as batch.fut

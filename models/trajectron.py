@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from data.batch import PEDESTRIAN, VEHICLE, SceneBatch
-from models.base import FixedMapCodes, Prediction, Predictor, observed_velocity
+from models.base import FixedMapCodes, Prediction, Predictor, encode_map, observed_velocity
 
 TYPE_CODES = {"VEHICLE": VEHICLE, "PEDESTRIAN": PEDESTRIAN}
 
@@ -540,20 +540,10 @@ class Trajectron(Predictor):
         return node
 
     def _map_codes(self, batch: SceneBatch, node_type: str) -> Tensor:
-        """Map encoder codes [B, N, 32] of the type's agents present now (0 elsewhere), from patches cropped
-        at each agent's current position and heading. Under `varying_agents` only the varying agents'
-        patches are cropped and encoded; the others' codes were computed on entry."""
+        """Map encoder codes [B, N, 32] of the type's agents present now (0 elsewhere; `encode_map`)."""
         encoder = self.models[node_type].map_encoder
-        keep = self._present(batch, node_type)
         fixed = self._fixed_maps.get(node_type)
-        if fixed is not None and fixed.usable_for(batch, self.training):
-            todo = keep & fixed.varying
-            codes = torch.where(keep[..., None], fixed.codes.to(batch.hist.dtype), 0.0)
-        else:
-            todo = keep
-            codes = batch.hist.new_zeros(*keep.shape, ENC_DIM)
-        patches = batch.maps.select_patches(batch.current, batch.heading[:, :, -1], todo)
-        return codes.index_put(todo.nonzero(as_tuple=True), encoder(patches))
+        return encode_map(batch, self._present(batch, node_type), encoder, ENC_DIM, fixed, self.training)
 
     @contextlib.contextmanager
     def varying_agents(self, batch: SceneBatch, varying: Tensor) -> Iterator[None]:
