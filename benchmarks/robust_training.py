@@ -11,7 +11,10 @@ forward costs; a training step one forward plus a full backward, ~3).
 Breakdown (first batch, mean of 3): `train_step_ms`; `attack_fixed_ms` (the attack with 0 steps:
 reconstruction + scoring the input and the final iterate); `attack_step_ms` (each PGD step); and
 `predictor_fwd_input_bwd_ms`, the predictor's own forward + input-only backward in eval mode with frozen
-parameters (the floor of an attack step). The target assumes that floor is 2/3 of a training step.
+parameters (the floor of an attack step). The target assumes that floor is 2/3 of a training step;
+`floor_adversarial_over_benign` = 1 + K * floor / training step is the ratio an attack with no work of its
+own (no reconstruction, dynamics or losses) would reach, so `floor_meets_target` false means the model
+alone rules the target out (its K-sample forward + input backward costs more than 2/3 of a training step).
 
 Augmentation, on the fly vs precomputed per epoch: `augment_on_the_fly_s` is the augmenter alone over
 the epoch's batches (as the regime runs it), `augment_precompute_s` the augmenter over the same scenes
@@ -146,6 +149,7 @@ def main() -> None:
     k = args.steps
     target = (2 * k + 3) / 3
     ratio = seconds["adversarial"] / seconds["benign"]
+    floor = costs["predictor_fwd_input_bwd_ms"] / costs["train_step_ms"]
     result = {
         "benchmark": "robust_training_epoch",
         "model": args.model,
@@ -166,7 +170,9 @@ def main() -> None:
         "augment_over_benign": seconds["augment"] / seconds["benign"],
         **costs,
         "attack_step_over_train_step": costs["attack_step_ms"] / costs["train_step_ms"],
-        "predictor_floor_over_train_step": costs["predictor_fwd_input_bwd_ms"] / costs["train_step_ms"],
+        "predictor_floor_over_train_step": floor,
+        "floor_adversarial_over_benign": 1 + k * floor,
+        "floor_meets_target": 1 + k * floor <= target,
         "augment_on_the_fly_s": on_the_fly,
         "augment_precompute_s": precompute,
         "precompute_chunk_scenes": args.precompute_chunk,

@@ -173,7 +173,8 @@ class MapCNN(nn.Module):
 
     def forward(self, patches: Tensor) -> Tensor:
         """[M, 3, P, P] in [0, 1] -> [M, out_dim]."""
-        x = patches * 2.0 - 1.0
+        # channels-last input: oneDNN runs these convolutions faster on CPU (same result up to rounding)
+        x = (patches * 2.0 - 1.0).contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
             x = F.leaky_relu(conv(x), 0.2)
         return self.fc(x.flatten(1))

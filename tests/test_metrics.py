@@ -84,3 +84,33 @@ def test_extra_mask_restricts_scored_agents_and_k_is_checked():
     assert metric.compute()["minADE_1"].item() == pytest.approx(3.0)
     with pytest.raises(ValueError, match="K=1"):
         metric.update(torch.zeros(1, 2, 3, 1, 2), _batch_with_future(fut, mask, mask))
+
+
+def test_offroad_by_speed_bins_agents_by_current_speed_and_averages_per_bin():
+    from benchmarks.offroad_by_speed import offroad_by_speed
+    from models.constant_velocity import ConstantVelocity
+
+    # a 10 m x 10 m raster, drivable for x < 5 m only (rows run along x at 3 px/m)
+    image = torch.zeros(1, 3, 30, 30, dtype=torch.uint8)
+    image[0, 0, :15] = 255
+    maps = RasterMap(image=image, corner=torch.zeros(1, 2), size=torch.tensor([[30, 30]]), scale=3.0)
+    # agent 0 parked at x = 1 (speed 0), agent 1 at x = 2 driving +x at 2 m/s, agent 2 padding
+    hist = torch.zeros(1, 3, 2, 2)
+    hist[0, 0, :, 0] = 1.0
+    hist[0, 1, :, 0] = torch.tensor([1.0, 2.0])
+    fut = torch.zeros(1, 3, 4, 2)
+    fut[0, 0, :, 0] = 1.0
+    fut[0, 1, :, 0] = torch.tensor([2.5, 3.0, 3.5, 4.0])  # brakes: stays on the road
+    agent_mask = torch.tensor([[True, True, False]])
+    batch = _batch_with_future(fut, agent_mask, agent_mask, maps=maps).replace(
+        hist=hist, hist_mask=torch.ones(1, 3, 2, dtype=torch.bool), dt=0.5
+    )
+    out = offroad_by_speed({"cv": ConstantVelocity(fut_len=4, num_samples=2)}, [batch], 2, [0.0, 0.5])
+    slow, moving = out["bins"]
+    assert (slow["agents"], moving["agents"], out["all"]["agents"]) == (1, 1, 2)
+    assert (slow["speed_max"], moving["speed_max"]) == (0.5, None)
+    # constant velocity: the parked car stays on the road; the moving one reaches x = 3, 4, 5, 6
+    assert slow["cv/ORR_2"] == 0.0 and moving["cv/ORR_2"] == 1.0
+    assert moving["cv/ORR_steps_2"] == pytest.approx(0.5)  # x = 5 and 6 lie off the road
+    assert out["all"]["cv/ORR_2"] == pytest.approx(0.5)
+    assert out["all"]["ground_truth/ORR_2"] == 0.0

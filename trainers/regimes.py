@@ -59,30 +59,31 @@ def derive_seed(*keys: int) -> int:
     return (int(state[0]) << 31) ^ int(state[1])
 
 
+def _with_option(attack: Attack, name: str, value, key: str) -> Attack:
+    """A shallow copy of `attack` with attribute `name` set; `key` names the config key in errors."""
+    if not hasattr(attack, name):
+        raise ValueError(f"{key}={value}, but attack {type(attack).__name__} has no {name} option")
+    out = copy.copy(attack)
+    setattr(out, name, value)
+    return out
+
+
 def with_steps(attack: Attack, steps: int | None, key: str) -> Attack:
     """A copy of `attack` with `steps` PGD steps (None: unchanged); `key` names the config key in errors."""
     if steps is None:
         return attack
-    if not hasattr(attack, "steps"):
-        raise ValueError(f"{key}={steps}, but attack {type(attack).__name__} has no steps")
     if steps < 0:
         raise ValueError(f"{key} must be >= 0, got {steps}")
-    out = copy.copy(attack)
-    out.steps = steps
-    return out
+    return _with_option(attack, "steps", steps, key)
 
 
 def with_iterate(attack: Attack, iterate: str | None, key: str) -> Attack:
     """A copy of `attack` returning its `best` or `last` iterate (None: unchanged)."""
     if iterate is None:
         return attack
-    if not hasattr(attack, "iterate"):
-        raise ValueError(f"{key}={iterate}, but attack {type(attack).__name__} has no iterate option")
     if iterate not in ("best", "last"):
         raise ValueError(f"{key} must be best, last or null, got {iterate!r}")
-    out = copy.copy(attack)
-    out.iterate = iterate
-    return out
+    return _with_option(attack, "iterate", iterate, key)
 
 
 class Regime:
