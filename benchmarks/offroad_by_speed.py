@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
 
+from benchmarks.report import emit_json
 from data.batch import SceneBatch
 from data.datamodule import datamodule_from_config
 from models.constant_velocity import ConstantVelocity
@@ -105,10 +105,7 @@ def main() -> None:
         "split": args.split,
         **offroad_by_speed(predictors, batches, k, args.bins),
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out is not None:
-        args.out.write_text(text + "\n")
+    emit_json(result, args.out)
 
 
 if __name__ == "__main__":

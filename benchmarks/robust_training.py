@@ -1,10 +1,12 @@
 """Cost of robust training: one training epoch per regime, same data and model, one run; JSON out.
 
 python -m benchmarks.robust_training [--model lstm|agentformer_small] [--steps 10] [--num-train 256]
+                                    [--repeats 5]
 
 Each regime (benign, adversarial with K = --steps PGD steps of AdvDO Opt-init, augment) builds its module
-from the same Hydra config as `train.py` (same seed, so the same initial weights) and runs one epoch of
-`training_step` + backward + Adam step over the same generator batches (a warm-up batch first). Target:
+from the same Hydra config as `train.py` (same seed, so the same initial weights) and times epochs of
+`training_step` + backward + Adam step over the same generator batches (a warm-up batch first; the
+median of --repeats passes). Target:
 adversarial <= (2K + 3) / 3 benign epochs (an attack step is one forward plus an input-only backward, ~2
 forward costs; a training step one forward plus a full backward, ~3).
 
@@ -24,8 +26,8 @@ in chunks of --precompute-chunk scenes (what a per-epoch precompute would cost, 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
+import statistics
 import time
 from pathlib import Path
 
@@ -36,6 +38,7 @@ from hydra.utils import instantiate
 from torch.utils.data import DataLoader
 
 from advdo.attacks import attack_mode
+from benchmarks.report import emit_json
 from data.datamodule import datamodule_from_config
 from train import build_module
 from trainers.regimes import AUGMENT, build_regime, derive_seed, with_steps
@@ -48,8 +51,9 @@ def config(overrides: list[str]):
         return compose(config_name="train", overrides=overrides)
 
 
-def epoch_seconds(cfg, batches: list, regime: str, steps: int) -> float:
-    """One training epoch (training_step + backward + optimizer step) over `batches`."""
+def epoch_seconds(cfg, batches: list, regime: str, steps: int, repeats: int) -> float:
+    """Median over `repeats` passes of one training epoch (training_step + backward + optimizer step)
+    over `batches`: a benign LSTM epoch lasts a tenth of a second, so one pass is mostly noise."""
     extra = [f"regime.attack_steps={steps}"] if regime == "adversarial" else []
     rcfg = config([*cfg, f"regime={regime}", *extra])
     L.seed_everything(0)
@@ -63,10 +67,13 @@ def epoch_seconds(cfg, batches: list, regime: str, steps: int) -> float:
         optimizer.step()
 
     step(0, batches[0])  # warm-up
-    start = time.perf_counter()
-    for i, batch in enumerate(batches):
-        step(i, batch)
-    return time.perf_counter() - start
+    passes = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for i, batch in enumerate(batches):
+            step(i, batch)
+        passes.append(time.perf_counter() - start)
+    return statistics.median(passes)
 
 
 def mean_ms(fn, repeats: int = 3) -> float:
@@ -115,6 +122,7 @@ def main() -> None:
     parser.add_argument("--num-train", type=int, default=256, help="generator scenes in the epoch")
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--precompute-chunk", type=int, default=512)
+    parser.add_argument("--repeats", type=int, default=5, help="epoch passes per regime (median)")
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = parser.parse_args()
 
@@ -129,7 +137,7 @@ def main() -> None:
     ds = dm.dataset("train")
     batches = list(DataLoader(ds, batch_size=args.batch, shuffle=False, collate_fn=ds.collate))
     regimes = ("benign", "adversarial", "augment")
-    seconds = {regime: epoch_seconds(base, batches, regime, args.steps) for regime in regimes}
+    seconds = {regime: epoch_seconds(base, batches, regime, args.steps, args.repeats) for regime in regimes}
 
     regime = build_regime(config([*base, "regime=augment"]), None)
 
@@ -157,6 +165,7 @@ def main() -> None:
         "scenes": len(ds),
         "batch_scenes": args.batch,
         "batches": len(batches),
+        "epoch_repeats": args.repeats,
         "attack": "advdo_opt_init",
         "attack_steps": k,
         "device": f"cpu ({platform.machine()})",
@@ -177,10 +186,7 @@ def main() -> None:
         "augment_precompute_s": precompute,
         "precompute_chunk_scenes": args.precompute_chunk,
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out is not None:
-        args.out.write_text(text + "\n")
+    emit_json(result, args.out)
 
 
 if __name__ == "__main__":
