@@ -1,4 +1,4 @@
-"""Cost of robust training: one training epoch per regime, same data and model, one run; JSON out.
+"""Cost of robust training: epochs per regime (median of repeated passes), same data and model, one run; JSON.
 
 python -m benchmarks.robust_training [--model lstm|agentformer_small] [--steps 10] [--num-train 256]
                                     [--repeats 5]
