@@ -267,8 +267,7 @@ class MapEncoder(nn.Module):
         self.dropout = nn.Dropout(dropout)
 
     def forward(self, patches: Tensor) -> Tensor:
-        """[M, 3, P, P] in [0, 1] -> [M, 32]; channels-last input: faster convolutions on CPU (oneDNN)."""
-        x = patches.contiguous(memory_format=torch.channels_last)
+        x = patches
         for conv in self.convs:
             x = F.leaky_relu(conv(x), 0.2)
         return self.dropout(self.fc(x.flatten(1)))

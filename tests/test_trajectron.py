@@ -225,10 +225,7 @@ def test_padding_agents_change_nothing() -> None:
     with torch.no_grad():
         ref = model(batch, mode="most_likely").samples
     real = batch.agent_mask[:, :, None, None, None]
-    # rtol: float32 rounding (the map CNN's convolution blocking depends on the number of patches)
-    torch.testing.assert_close(
-        torch.where(real, out[:, :n], 0), torch.where(real, ref, 0), atol=1e-6, rtol=1e-6
-    )
+    torch.testing.assert_close(torch.where(real, out[:, :n], 0), torch.where(real, ref, 0), atol=1e-6, rtol=0)
     (grad,) = torch.autograd.grad((out[:, :n] * real).sum(), hist)
     assert grad[:, n:].abs().max() == 0
     assert grad[:, :n].abs().max() > 0

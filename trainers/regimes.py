@@ -37,7 +37,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
 from torch.utils.data import DataLoader
 
-from advdo.attacks import AttackResult
+from advdo.attacks import ITERATES, AttackResult
 from advdo.augment import DirectionalAugment
 from advdo.bounds import DatasetBounds
 from data.batch import SceneBatch
@@ -81,8 +81,8 @@ def with_iterate(attack: Attack, iterate: str | None, key: str) -> Attack:
     """A copy of `attack` returning its `best` or `last` iterate (None: unchanged)."""
     if iterate is None:
         return attack
-    if iterate not in ("best", "last"):
-        raise ValueError(f"{key} must be best, last or null, got {iterate!r}")
+    if iterate not in ITERATES:
+        raise ValueError(f"{key} must be one of {ITERATES} or null, got {iterate!r}")
     return _with_option(attack, "iterate", iterate, key)
 
 
