@@ -43,6 +43,7 @@ def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule | None = None
         lr=optim.lr,
         model_config=OmegaConf.to_container(cfg.model, resolve=True),
         regime=build_regime(cfg, datamodule) if cfg.get("regime") is not None else None,
+        train_rotation_deg=cfg.data.get("train_rotation_deg"),
     )
 
 

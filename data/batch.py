@@ -30,17 +30,24 @@ class RasterMap:
     `image[b, c, r, k]` is pixel (row r, column k) of scene b; rows run along the scene frame's x axis and
     columns along its y axis (the nuScenes raster convention): pixel centre (r, k) lies at
     x = corner[b, 0] + r / scale, y = corner[b, 1] + k / scale. Pixels outside `size[b]` are padding
-    (all channels 0, i.e. not drivable).
+    (all channels 0, i.e. not drivable). A batch rotated by `SceneBatch.rotated` keeps its raster and
+    records the angle in `rotation`: the (x, y) above are then those of the scene frame rotated back.
     """
 
     image: Tensor  # [B, 3, R, C] uint8 (0 or 255) or float in [0, 1]
     corner: Tensor  # [B, 2] scene-frame (x, y) of pixel (0, 0)
     size: Tensor  # [B, 2] long, valid (rows, cols) per scene
     scale: float  # pixels per metre
+    rotation: Tensor | None = None  # [B] radians the scene frame was rotated by since the raster was made
 
     def to(self, device: torch.device | str) -> RasterMap:
+        rotation = None if self.rotation is None else self.rotation.to(device)
         return dataclasses.replace(
-            self, image=self.image.to(device), corner=self.corner.to(device), size=self.size.to(device)
+            self,
+            image=self.image.to(device),
+            corner=self.corner.to(device),
+            size=self.size.to(device),
+            rotation=rotation,
         )
 
     def float_image(self, dtype: torch.dtype) -> Tensor:
@@ -58,8 +65,10 @@ class RasterMap:
 
     def pixel_coords(self, points: Tensor) -> Tensor:
         """Scene-frame points [B, ..., 2] -> fractional (row, col) pixel coordinates [B, ..., 2]."""
-        corner = self.corner.view(self.corner.shape[0], *([1] * (points.dim() - 2)), 2)
-        return (points - corner) * self.scale
+        lead = (self.corner.shape[0], *([1] * (points.dim() - 2)))
+        if self.rotation is not None:
+            points = rotate_points(points, -self.rotation.to(points.dtype).view(lead))
+        return (points - self.corner.view(*lead, 2)) * self.scale
 
     def is_drivable(self, points: Tensor) -> Tensor:
         """Bool [B, ...]: does the nearest pixel of each point [B, ..., 2] lie on the drivable area.
@@ -128,7 +137,22 @@ class RasterMap:
         return picked[valid]
 
     def index(self, idx: Tensor | slice | list[int]) -> RasterMap:
-        return dataclasses.replace(self, image=self.image[idx], corner=self.corner[idx], size=self.size[idx])
+        rotation = None if self.rotation is None else self.rotation[idx]
+        return dataclasses.replace(
+            self, image=self.image[idx], corner=self.corner[idx], size=self.size[idx], rotation=rotation
+        )
+
+    def rotated(self, angle: Tensor) -> RasterMap:
+        """The same raster seen from a scene frame rotated by `angle` [B] more (radians)."""
+        rotation = angle if self.rotation is None else self.rotation + angle
+        return dataclasses.replace(self, rotation=rotation)
+
+
+def rotate_points(points: Tensor, angle: Tensor) -> Tensor:
+    """Rotate points [..., 2] about the origin by `angle` (radians, broadcast against points[..., 0])."""
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    x, y = points.unbind(-1)
+    return torch.stack([cos * x - sin * y, sin * x + cos * y], -1)
 
 
 @dataclass(frozen=True)
@@ -198,6 +222,29 @@ class SceneBatch:
     def replace(self, **changes) -> SceneBatch:
         """A new batch with some fields replaced; the original is left untouched."""
         return dataclasses.replace(self, **changes)
+
+    def rotated(self, angle: Tensor) -> SceneBatch:
+        """The scenes rotated about their frame's origin by `angle` [B] (radians): positions, headings,
+        dense states and the map lookups (`RasterMap.rotation`) together, so every model input is the
+        same scene seen turned (Trajectron++'s rotation augmentation). `origin` is left as it is; the
+        world position of a rotated scene-frame point p is rotate(p, -angle) + origin."""
+        angle = angle.to(self.hist.dtype)
+        per_agent = angle[:, None, None]
+        changes: dict = {
+            "hist": rotate_points(self.hist, per_agent),
+            "fut": rotate_points(self.fut, per_agent),
+            "heading": self.heading + per_agent,
+        }
+        if self.maps is not None:
+            changes["maps"] = self.maps.rotated(angle)
+        if self.dense is not None:
+            states = self.dense.states
+            xy = rotate_points(states[..., :2], per_agent.to(states.dtype))
+            heading = states[..., 2:3] + per_agent[..., None].to(states.dtype)
+            changes["dense"] = self.dense.__class__(
+                torch.cat([xy, heading, states[..., 3:]], -1), self.dense.dt, self.dense.hist_steps
+            )
+        return self.replace(**changes)
 
     def to(self, device: torch.device | str) -> SceneBatch:
         changes = {}

@@ -116,6 +116,9 @@ def read_map(map_dir: Path, scene: str) -> tuple[np.ndarray, np.ndarray, float]:
     return image, np.array([x_min, y_min]), float(scale)
 
 
+TUNE_EVERY = 10  # `<folder>:tune` holds every 10th scene (10 %), `<folder>:fit` the other 90 %
+
+
 class NuScenesSource:
     """Loader of the nuScenes prediction labels and maps under `<root>/nuscenes_pred`."""
 
@@ -163,16 +166,28 @@ class NuScenesSource:
         return paths
 
     def label_files(self, split: str) -> list[Path]:
-        folder = self.base / "label" / self.splits[split]
+        """The split's scene files; `<folder>:tune` is every TUNE_EVERY-th scene of a folder (in name
+        order), `<folder>:fit` the others, so that hyperparameters can be chosen on part of train."""
+        spec = self.splits[split]
+        folder_name, _, part = spec.partition(":")
+        if part not in ("", "fit", "tune"):
+            raise DataError(
+                f"data.{split}_split={spec!r}: after ':' comes 'fit' or 'tune' (a part of the folder), "
+                f"got {part!r}"
+            )
+        folder = self.base / "label" / folder_name
         if not folder.is_dir():
             existing = sorted(p.name for p in (self.base / "label").glob("*") if p.is_dir())
             raise DataError(
-                f"split folder {folder} does not exist (data.{split}_split={self.splits[split]!r}); "
+                f"split folder {folder} does not exist (data.{split}_split={spec!r}); "
                 f"available: {existing}. The shared copy has no test folder: use data.test_split=val"
             )
         paths = sorted(folder.glob("scene-*.txt"))
         if not paths:
             raise DataError(f"split folder {folder} (data.{split}_split) holds no scene-*.txt label files")
+        if part:
+            tune = [i % TUNE_EVERY == TUNE_EVERY - 1 for i in range(len(paths))]
+            paths = [p for p, t in zip(paths, tune, strict=True) if t == (part == "tune")]
         return paths
 
     def config(self) -> dict:

@@ -53,9 +53,16 @@ class AgentAwareAttention(nn.Module):
         self.k_self_proj = nn.Linear(d_model, d_model)
         self.out_proj = nn.Linear(d_model, d_model)
         self.dropout = nn.Dropout(dropout)
-        for lin in (self.q_proj, self.k_proj, self.v_proj, self.q_self_proj, self.k_self_proj):
-            nn.init.xavier_uniform_(lin.weight)
-            nn.init.zeros_(lin.bias)
+        # the original initialises its stacked in-projections [3D, D] (Q, K, V) and [2D, D] (Q_self,
+        # K_self) with one xavier_uniform_ each: the fan counts the stack, not one projection
+        stacks = ((self.q_proj, self.k_proj, self.v_proj), (self.q_self_proj, self.k_self_proj))
+        for stack in stacks:
+            weight = torch.empty(len(stack) * d_model, d_model)
+            nn.init.xavier_uniform_(weight)
+            for lin, part in zip(stack, weight.chunk(len(stack)), strict=True):
+                with torch.no_grad():
+                    lin.weight.copy_(part)
+                nn.init.zeros_(lin.bias)
         nn.init.zeros_(self.out_proj.bias)
 
     def keys(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -272,6 +279,7 @@ class AgentFormer(Predictor):
         map_dim: int = 32,
         map_patch_px: int = 100,
         traj_scale: float = 10.0,
+        scene_orig_all_past: bool = False,
         kl_clip: float = 2.0,
         rotate_scenes: bool = True,
         ar_detach: bool = True,
@@ -283,6 +291,7 @@ class AgentFormer(Predictor):
         self.use_heading = use_heading
         self.z_dim = z_dim
         self.traj_scale = traj_scale
+        self.scene_orig_all_past = scene_orig_all_past
         self.kl_clip = kl_clip
         self.rotate_scenes = rotate_scenes
         self.ar_detach = ar_detach
@@ -314,9 +323,11 @@ class AgentFormer(Predictor):
         )
         self.dec_mlp, mlp_out = mlp(d_model, list(dec_mlp), nn.ReLU)
         self.dec_out = nn.Linear(mlp_out, 2)
-        for lin in (self.q_z_net, self.p_z_net, self.dec_out):
-            nn.init.xavier_uniform_(lin.weight)
-            nn.init.zeros_(lin.bias)
+        # the original's `initialize_weights`: N(0, 0.01) for the latent heads, the decoder MLP and its output
+        for lin in (self.q_z_net, self.p_z_net, *self.dec_mlp.modules(), self.dec_out):
+            if isinstance(lin, nn.Linear):
+                nn.init.normal_(lin.weight, 0.0, 0.01)
+                nn.init.zeros_(lin.bias)
 
     # ----------------------------------------------------------------- inputs
     def _inputs(self, batch: SceneBatch, theta: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -328,7 +339,10 @@ class AgentFormer(Predictor):
         hist = _fill_from_later(batch.hist, batch.hist_mask)
         mask = batch.agent_mask
         weights = mask.to(hist.dtype)[..., None]
-        origin = (hist[:, :, -1] * weights).sum(1) / weights.sum(1).clamp_min(1.0)  # [B, 2]
+        if self.scene_orig_all_past:  # the mean over every agent's (filled) history, as the original's option
+            origin = (hist * weights[..., None]).sum((1, 2)) / (weights.sum(1) * hist.shape[2]).clamp_min(1.0)
+        else:  # the mean of the current positions
+            origin = (hist[:, :, -1] * weights).sum(1) / weights.sum(1).clamp_min(1.0)  # [B, 2]
         pos = (hist - origin[:, None, None]) / self.traj_scale
         heading = batch.heading[:, :, -1]
         static = []

@@ -48,7 +48,7 @@ def encode_map(
         todo = mask
         codes = batch.hist.new_zeros(*mask.shape, out_dim)
     patches = batch.maps.select_patches(batch.current, batch.heading[:, :, -1], todo, **crop)
-    return codes.index_put(todo.nonzero(as_tuple=True), encoder(patches))
+    return codes.index_put(todo.nonzero(as_tuple=True), encoder(patches).to(codes.dtype))  # autocast: bf16
 
 
 @dataclass(frozen=True)

@@ -81,6 +81,10 @@ class AgentFormerDLow(Predictor):
         self.z_dim = self.predictor.z_dim
         d_model = self.predictor.p_z_net.in_features
         self.q_mlp, hidden = mlp(d_model, list(qnet_mlp), nn.Tanh)
+        for layer in self.q_mlp:  # the original's MLP class initialises N(0, 0.01)
+            if isinstance(layer, nn.Linear):
+                nn.init.normal_(layer.weight, 0.0, 0.01)
+                nn.init.zeros_(layer.bias)
         self.q_A = nn.Linear(hidden, num_samples * self.z_dim)
         self.q_b = nn.Linear(hidden, num_samples * self.z_dim)
         self.kl_weight, self.kl_clip = kl_weight, kl_clip

@@ -7,17 +7,20 @@ Top to bottom, per node type (VEHICLE, PEDESTRIAN each have their own parameters
    position and divided by the attention radius.
 2. Node history LSTM (32) over the standardised states.
 3. Edge encoders: for every neighbour type, the standardised states of the neighbours within the
-   attention radius at the current frame are summed (masked distance tensors, one einsum), concatenated
-   with the node's states and run through that edge type's LSTM (32); encodings of edge types without
-   neighbours are zeroed; additive attention (query: node history) combines the edge types.
-4. Map CNN (vehicles, `use_map`) on agent-centric heading-rotated patches -> 32.
-5. Bidirectional-LSTM future encoder (training only) -> posterior q(z|x,y); MLP prior p(z|x); one
-   categorical latent with 25 values, logits mean-centred and clipped (annealed clip), as in the original.
+   attention radius at the current frame, relative to the node's current state on the shared dimensions,
+   are summed (masked distance tensors, one einsum), concatenated with the node's states and run through
+   that edge type's LSTM (32); encodings of edge types without neighbours are zeroed; additive attention
+   (query: node history) combines the edge types, followed by dropout.
+4. Map CNN (vehicles, `use_map`) on agent-centric heading-rotated patches scaled to [-1, 1] -> 32.
+5. Bidirectional-LSTM future encoder (training only; its final [h_f, h_b, c_f, c_b], 128) -> posterior
+   q(z|x,y); MLP prior p(z|x); one categorical latent with 25 values, logits mean-centred, and clipped
+   (annealed clip) in training only, as in the original.
 6. GRU decoder (128): per step a bivariate Gaussian over the control (pedestrians: velocity; vehicles:
    yaw rate and acceleration), the sampled control is fed back.
 7. Dynamics: single integrator (pedestrians), unicycle (vehicles); in training the control Gaussians
    are propagated to position Gaussians (means integrated, covariances by linearisation), at test time
-   sampled or most-likely controls are integrated, so every predicted position comes from controls.
+   a fresh draw of the per-step control Gaussians (or their means) is integrated, as in the original,
+   so every predicted position comes from controls.
 
 Loss: -ELBO = -(sum_t min(log p(y_t|x), 6) - w_kl * max(KL(q||p), 0.07) + I_p(x; z)), with p(y_t|x) the
 per-step mixture over the 25 latent values weighted by q, the KL weight annealed by a sigmoid to 100
@@ -54,6 +57,15 @@ STANDARDISATION = {
 STATE_DIMS = {"VEHICLE": 8, "PEDESTRIAN": 6}
 
 LATENT_VALUES = 25
+# forward's test-time modes, after the original's `predict(z_mode, gmm_mode, full_dist)`:
+PREDICT_MODES = {
+    "sample": "z ~ p(z|x), controls sampled (z_mode=False, gmm_mode=False, full_dist=False; best-of-K)",
+    "z_mode": "the most likely z for all K, controls sampled (z_mode=True)",
+    "gmm_mode": "z ~ p(z|x), control means (gmm_mode=True)",
+    "most_likely": "the most likely z and the control means: one trajectory (z_mode=True, gmm_mode=True)",
+    "full_dist": "all 25 z decoded per sample, each step's control drawn from the 25-component mixture "
+    "weighted by p(z|x) (full_dist=True)",
+}
 ENC_DIM = 32  # history, edge, edge-influence, future (per direction) and map encodings
 DEC_DIM = 128
 SMALL_YAW_RATE = 1e-2  # below this the unicycle step uses its first-order expansion in the yaw rate
@@ -197,6 +209,16 @@ def unicycle_distribution(initial: Tensor, mean: Tensor, cov: Tensor, dt: float)
     return torch.stack(means, -2), torch.stack(covs, -3)
 
 
+def sample_bivariate(mean: Tensor, cov: Tensor) -> Tensor:
+    """One reparameterised draw from each bivariate normal, mean [..., 2], cov [..., 2, 2] -> [..., 2]
+    (the 2x2 Cholesky factor written out)."""
+    l00 = cov[..., 0, 0].sqrt()
+    l10 = cov[..., 1, 0] / l00
+    l11 = (cov[..., 1, 1] - l10**2).clamp_min(0.0).sqrt()
+    e0, e1 = torch.randn_like(mean).unbind(-1)
+    return mean + torch.stack([l00 * e0, l10 * e0 + l11 * e1], -1)
+
+
 def gaussian_log_prob(x: Tensor, mean: Tensor, cov: Tensor) -> Tensor:
     """Bivariate normal log density; x, mean [..., 2], cov [..., 2, 2] -> [...]."""
     a = cov[..., 0, 0] + POSITION_VARIANCE_FLOOR
@@ -215,7 +237,8 @@ def gaussian_log_prob(x: Tensor, mean: Tensor, cov: Tensor) -> Tensor:
 
 class MaskedLSTM(nn.Module):
     """LSTM over [M, S, D] that skips unobserved steps (state carried over), so an agent's encoding starts
-    at its first observed step, like the original's variable-length sequences. Returns the final h [M, H]."""
+    at its first observed step, like the original's variable-length sequences. Returns the final (h, c),
+    each [M, H]."""
 
     def __init__(self, input_dim: int, hidden: int) -> None:
         super().__init__()
@@ -223,7 +246,7 @@ class MaskedLSTM(nn.Module):
 
     def forward(
         self, x: Tensor, mask: Tensor, state: tuple[Tensor, Tensor] | None = None, reverse: bool = False
-    ) -> Tensor:
+    ) -> tuple[Tensor, Tensor]:
         m = x.shape[0]
         if state is None:
             zeros = x.new_zeros(m, self.cell.hidden_size)
@@ -234,7 +257,7 @@ class MaskedLSTM(nn.Module):
             h_new, c_new = self.cell(x[:, s], (h, c))
             keep = mask[:, s, None]
             h, c = torch.where(keep, h_new, h), torch.where(keep, c_new, c)
-        return h
+        return h, c
 
 
 class AdditiveAttention(nn.Module):
@@ -267,7 +290,8 @@ class MapEncoder(nn.Module):
         self.dropout = nn.Dropout(dropout)
 
     def forward(self, patches: Tensor) -> Tensor:
-        x = patches
+        """Patches in [0, 1] -> [M, 32]; the CNN sees them in [-1, 1] (original: `map * 2 - 1`)."""
+        x = patches * 2 - 1
         for conv in self.convs:
             x = F.leaky_relu(conv(x), 0.2)
         return self.dropout(self.fc(x.flatten(1)))
@@ -289,7 +313,7 @@ class NodeTypeModel(nn.Module):
         self.future_bwd = MaskedLSTM(2, ENC_DIM)
         self.future_h0 = nn.Linear(sd, ENC_DIM)
         self.future_c0 = nn.Linear(sd, ENC_DIM)
-        self.posterior = nn.Linear(self.x_dim + 2 * ENC_DIM, LATENT_VALUES)
+        self.posterior = nn.Linear(self.x_dim + 4 * ENC_DIM, LATENT_VALUES)  # x and [h_f, h_b, c_f, c_b]
         self.prior_hidden = nn.Linear(self.x_dim, 32)
         self.prior = nn.Linear(32, LATENT_VALUES)
         zx = LATENT_VALUES + self.x_dim
@@ -308,25 +332,26 @@ class NodeTypeModel(nn.Module):
     def encode(self, node: dict[str, Tensor]) -> Tensor:
         """Rows of this type -> context x [M, x_dim]."""
         states, mask = node["states"], node["mask"]  # [M, H, sd], [M, H]
-        history = self.rnn_dropout(self.history(states, mask))  # [M, 32]
+        history = self.rnn_dropout(self.history(states, mask)[0])  # [M, 32]
         edge_codes = []
         for u in self.neighbour_types:
             joint = torch.cat([node[f"neighbours_{u}"], states], dim=-1)
-            code = self.rnn_dropout(self.edges[u](joint, mask))
+            code = self.rnn_dropout(self.edges[u](joint, mask)[0])
             edge_codes.append(code * node[f"has_{u}"][:, None].to(code.dtype))
-        influence = self.attention(torch.stack(edge_codes, dim=1), history)  # [M, 32]
+        influence = self.rnn_dropout(self.attention(torch.stack(edge_codes, dim=1), history))  # [M, 32]
         parts = [influence, history]
         if self.map_encoder is not None:
             parts.append(node["map"])  # the map encoder's codes (Trajectron._map_codes)
         return torch.cat(parts, dim=-1)
 
     def encode_future(self, node: dict[str, Tensor], future: Tensor, future_mask: Tensor) -> Tensor:
-        """Standardised future positions [M, T, 2] -> [M, 64] (forward state initialised from the present)."""
+        """Standardised future positions [M, T, 2] -> the final states [h_f, h_b, c_f, c_b] [M, 128] of the
+        bi-LSTM (forward state initialised from the present, backward from zeros), as in the original."""
         present = node["present"]
         h0 = (self.future_h0(present), self.future_c0(present))
-        fwd = self.future_fwd(future, future_mask, h0)
-        bwd = self.future_bwd(future, future_mask, reverse=True)
-        return self.rnn_dropout(torch.cat([fwd, bwd], dim=-1))
+        h_f, c_f = self.future_fwd(future, future_mask, h0)
+        h_b, c_b = self.future_bwd(future, future_mask, reverse=True)
+        return self.rnn_dropout(torch.cat([h_f, h_b, c_f, c_b], dim=-1))
 
     def prior_logits(self, x: Tensor) -> Tensor:
         return self.prior(self.mlp_dropout(torch.relu(self.prior_hidden(x))))
@@ -353,13 +378,7 @@ class NodeTypeModel(nn.Module):
             cov = torch.stack(
                 [torch.stack([sigma[:, 0] ** 2, off], -1), torch.stack([off, sigma[:, 1] ** 2], -1)], -2
             )
-            if sample:
-                e0, e1 = torch.randn_like(mean).unbind(-1)
-                action = mean + torch.stack(
-                    [sigma[:, 0] * e0, sigma[:, 1] * (corr * e0 + torch.sqrt(1 - corr**2) * e1)], -1
-                )
-            else:
-                action = mean
+            action = sample_bivariate(mean, cov) if sample else mean
             means.append(mean)
             covs.append(cov)
             used.append(action)
@@ -404,9 +423,9 @@ class NodeTypeModel(nn.Module):
 class Trajectron(Predictor):
     """Trajectron++ over SceneBatches.
 
-    `forward(batch, num_samples, mode)`: mode "sample" (default, the original's best-of-K protocol) draws
-    z from the prior and controls from the Gaussians; "most_likely" takes the prior's arg-max z and the
-    Gaussian means (one deterministic trajectory, K = 1, probability 1).
+    `forward(batch, num_samples, mode)`: the modes of PREDICT_MODES (default `predict_mode`, "sample":
+    the original's best-of-K protocol); "most_likely" gives one deterministic trajectory (K = 1,
+    probability 1), the others K equally weighted samples.
     """
 
     def __init__(
@@ -421,8 +440,12 @@ class Trajectron(Predictor):
         kl_floor: float = 0.07,
         kl_weight: float = 100.0,
         kl_crossover: float = 400.0,
+        predict_mode: str = "sample",
     ) -> None:
         super().__init__()
+        if predict_mode not in PREDICT_MODES:
+            raise ValueError(f"model.predict_mode must be one of {list(PREDICT_MODES)}, got {predict_mode!r}")
+        self.predict_mode = predict_mode
         node_types = list(node_types)
         unknown = [t for t in node_types if t not in TYPE_CODES]
         if not node_types or unknown:
@@ -461,8 +484,12 @@ class Trajectron(Predictor):
         return sigmoid_anneal(int(self.iteration), 0.05, 5.0, 300.0, 60.0)
 
     def clip_logits(self, logits: Tensor) -> Tensor:
+        """Mean-centred latent logits, clipped (annealed clip) in training mode only, as in the original."""
+        centred = logits - logits.mean(-1, keepdim=True)
+        if not self.training:
+            return centred
         c = self.current_logit_clip()
-        return (logits - logits.mean(-1, keepdim=True)).clamp(-c, c)
+        return centred.clamp(-c, c)
 
     def param_groups(self, lr: float) -> list[dict]:
         """The map encoder gets its own learning rate (`model.map_lr`), everything else `lr`."""
@@ -528,11 +555,17 @@ class Trajectron(Predictor):
                 & (present_now & (batch.agent_type == TYPE_CODES[u]))[:, None]
             )
             adj = adj.to(batch.hist.dtype)
-            # sum_j adj_ij [(p_j(s) - p_i) / r, motion_j(s)] with unobserved steps of j contributing zeros
+            # sum_j adj_ij [(p_j(s) - p_i) / r, motion_j(s) - motion_i] with unobserved steps of j
+            # contributing zeros; as in the original, the node's current state is subtracted on the
+            # dimensions both types share (velocity, acceleration; vehicle-vehicle also heading, rate)
+            shared = min(STATE_DIMS[u], STATE_DIMS[node_type]) - 2
+            own = F.pad(motion(u)[:, :, -1, :shared], (0, STATE_DIMS[u] - 2 - shared))  # [B, N, d_u - 2]
             gathered = torch.cat([batch.hist * observed, observed, motion(u)], -1)  # [B, N, H, 3 + d_u - 2]
             summed = torch.einsum("bij,bjsd->bisd", adj, gathered)
-            pos = (summed[..., :2] - summed[..., 2:3] * current[:, :, None]) / self.radius[node_type, u]
-            nbr = torch.cat([pos, summed[..., 3:]], -1) * observed  # only where the node itself is observed
+            count = summed[..., 2:3]  # observed neighbours per step
+            pos = (summed[..., :2] - count * current[:, :, None]) / self.radius[node_type, u]
+            rel_motion = summed[..., 3:] - count * own[:, :, None]
+            nbr = torch.cat([pos, rel_motion], -1) * observed  # only where the node itself is observed
             node[f"neighbours_{u}"] = nbr.reshape(b * n, h, -1)[rows]
             node[f"has_{u}"] = (adj.sum(-1) > 0).reshape(-1)[rows]
         if self.models[node_type].map_encoder is not None:
@@ -576,9 +609,15 @@ class Trajectron(Predictor):
 
     # --- prediction --------------------------------------------------------------------------------------
 
-    def forward(self, batch: SceneBatch, num_samples: int | None = None, mode: str = "sample") -> Prediction:
-        if mode not in ("sample", "most_likely"):
-            raise ValueError(f"Trajectron mode must be 'sample' or 'most_likely', got {mode!r}")
+    def forward(
+        self, batch: SceneBatch, num_samples: int | None = None, mode: str | None = None
+    ) -> Prediction:
+        """K trajectories per agent [B, N, K, T, 2] under `mode` (default `model.predict_mode`, see
+        PREDICT_MODES): the sampled controls are fed back to the decoder, and the output integrates a
+        fresh draw of the per-step control Gaussians (or their means), as the original's `predict`."""
+        mode = self.predict_mode if mode is None else mode
+        if mode not in PREDICT_MODES:
+            raise ValueError(f"Trajectron mode must be one of {list(PREDICT_MODES)}, got {mode!r}")
         self._check(batch)
         k = 1 if mode == "most_likely" else (num_samples or self.default_num_samples)
         b, n = batch.agent_mask.shape
@@ -590,19 +629,41 @@ class Trajectron(Predictor):
                 continue
             node = self._features(batch, rows, node_type)
             x = model.encode(node)
-            logits = self.clip_logits(model.prior_logits(x))  # [M, 25]
-            if mode == "sample":
-                z_index = torch.multinomial(torch.softmax(logits, -1), k, replacement=True)  # [M, K]
-            else:
-                z_index = logits.argmax(-1, keepdim=True)
-            z = F.one_hot(z_index, LATENT_VALUES).to(x.dtype)
-            _, _, controls = model.decode(x, node["present"], z, sample=mode == "sample")
+            controls = self._output_controls(model, x, node, k, mode)  # [M, K, T, 2]
             rel = model.integrate(x, node, controls, batch.dt)  # [M, K, T, 2]
             positions = rel + batch.current.reshape(b * n, 1, 1, 2)[rows]
             out = out.index_copy(0, rows, positions)
         samples = out.reshape(b, n, k, self.fut_len, 2)
         probs = torch.full((b, n, k), 1.0 / k, dtype=samples.dtype, device=samples.device)
         return Prediction(samples=samples, probs=probs)
+
+    def _output_controls(
+        self, model: NodeTypeModel, x: Tensor, node: dict[str, Tensor], k: int, mode: str
+    ) -> Tensor:
+        """The K control sequences [M, K, T, 2] that `forward` integrates, per PREDICT_MODES."""
+        logits = self.clip_logits(model.prior_logits(x))  # [M, 25]
+        m = x.shape[0]
+        if mode == "full_dist":
+            # every latent value decoded for every sample; each step draws its component from p(z|x)
+            z = torch.eye(LATENT_VALUES, dtype=x.dtype, device=x.device).repeat(k, 1).expand(m, -1, -1)
+            mean, cov, _ = model.decode(x, node["present"], z, sample=True)  # [M, K * 25, T, 2(, 2)]
+            mean = mean.reshape(m, k, LATENT_VALUES, self.fut_len, 2)
+            cov = cov.reshape(m, k, LATENT_VALUES, self.fut_len, 2, 2)
+            probs = torch.softmax(logits, -1)[:, None].expand(-1, k * self.fut_len, -1)
+            probs = probs.reshape(-1, LATENT_VALUES)
+            component = torch.multinomial(probs, 1).reshape(m, k, 1, self.fut_len)  # [M, K, 1, T]
+            pick = component[..., None].expand(-1, -1, -1, -1, 2)
+            mean = mean.gather(2, pick).squeeze(2)
+            cov = cov.gather(2, pick[..., None].expand(-1, -1, -1, -1, 2, 2)).squeeze(2)
+            return sample_bivariate(mean, cov)
+        if mode in ("sample", "gmm_mode"):
+            z_index = torch.multinomial(torch.softmax(logits, -1), k, replacement=True)  # [M, K]
+        else:
+            z_index = logits.argmax(-1, keepdim=True).expand(-1, k)
+        z = F.one_hot(z_index, LATENT_VALUES).to(x.dtype)
+        gaussian_means = mode in ("gmm_mode", "most_likely")
+        mean, cov, _ = model.decode(x, node["present"], z, sample=not gaussian_means)
+        return mean if gaussian_means else sample_bivariate(mean, cov)
 
     # --- training ----------------------------------------------------------------------------------------
 

@@ -80,6 +80,7 @@ def test_padding_agents_change_nothing() -> None:
 
 
 def test_loss_ignores_padding_agents() -> None:
+    """Garbage in the padding changes neither the posterior nor any term of the training loss."""
     batch = make_batch(2, agents_per_scene=[3, 2], hist_len=4, fut_len=6)
     model = tiny().eval()
     model.rotate_scenes = False
@@ -95,6 +96,14 @@ def test_loss_ignores_padding_agents() -> None:
     valid = batch.agent_mask
     for a, b in zip(q, q2, strict=True):
         torch.testing.assert_close(a[valid], b[valid], atol=1e-5, rtol=0)
+    model.train()
+    torch.manual_seed(3)
+    clean = model.loss(batch)
+    torch.manual_seed(3)
+    dirty = model.loss(garbage)
+    assert set(clean) == {"loss", "mse", "kld", "sample"}
+    for key, value in clean.items():
+        torch.testing.assert_close(dirty[key], value, atol=1e-5, rtol=1e-5)
 
 
 def test_kl_clamp_is_per_scene() -> None:
@@ -145,6 +154,7 @@ def test_kv_cache_equals_uncached_eval_and_train() -> None:
     torch.testing.assert_close(g1, g2, atol=1e-4, rtol=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("use_map", [False, True])
 def test_gradients_match_finite_differences(use_map: bool) -> None:
     batch = make_batch(2, agents_per_scene=[3, 2], hist_len=3, fut_len=4, seed=3)
@@ -192,9 +202,52 @@ def test_gradients_match_finite_differences(use_map: bool) -> None:
 
 def test_parameter_count_matches_published() -> None:
     model = AgentFormer(use_map=True)  # nuScenes w/ map, paper sizes
-    count = sum(p.numel() for p in model.parameters())
-    print(f"AgentFormer nuScenes w/ map parameters: {count}")
-    assert abs(count - 6.3e6) / 6.3e6 < 0.05
+    assert sum(p.numel() for p in model.parameters()) == 6_323_331
+
+
+def test_initialisation_follows_the_original() -> None:
+    """The original: one xavier_uniform_ over each stacked in-projection ([3D, D] for Q, K, V and [2D, D]
+    for Q_self, K_self), zero biases, and N(0, 0.01) for the latent heads, the decoder MLP and output."""
+    torch.manual_seed(0)
+    model = AgentFormer(use_map=True)
+    d = 256
+    attentions = [m for m in model.modules() if m.__class__.__name__ == "AgentAwareAttention"]
+    assert len(attentions) == 10  # 2 context-encoder layers; 2 x (self, cross) in the future encoder, decoder
+    for att in attentions:
+        for names, rows in ((("q_proj", "k_proj", "v_proj"), 3), (("q_self_proj", "k_self_proj"), 2)):
+            weights = torch.cat([getattr(att, n).weight for n in names]).detach()
+            bound = (6.0 / (d + rows * d)) ** 0.5
+            assert float(weights.abs().max()) <= bound
+            # uniform on [-bound, bound]: variance bound^2 / 3
+            assert abs(float(weights.var()) - bound**2 / 3) < 0.05 * bound**2 / 3
+            assert all(float(getattr(att, n).bias.abs().max()) == 0 for n in names)
+    heads = [model.q_z_net, model.p_z_net, model.dec_out]
+    heads += [m for m in model.dec_mlp.modules() if isinstance(m, torch.nn.Linear)]
+    for lin in heads:
+        assert abs(float(lin.weight.detach().std()) - 0.01) < 0.001 and float(lin.bias.abs().max()) == 0
+
+
+def test_kl_free_bits_clamp_holds_in_the_training_loss() -> None:
+    """With q = p (both heads zero: N(0, 1)) the unclamped KL is 0; the loss reports the clamp, 2."""
+    batch = make_batch(3, agents_per_scene=[4, 2, 3], hist_len=4, fut_len=6)
+    model = tiny().train()
+    with torch.no_grad():
+        for head in (model.q_z_net, model.p_z_net):
+            head.weight.zero_()
+            head.bias.zero_()
+    torch.testing.assert_close(model.loss(batch)["kld"], torch.tensor(2.0))
+
+
+def test_scene_origin_over_all_past_positions() -> None:
+    """`scene_orig_all_past` (the original's ETH/UCY option): the origin is the mean over every agent's
+    whole history, not over the current positions."""
+    batch = make_batch(3, agents_per_scene=[4, 2, 3], hist_len=4, fut_len=6, with_maps=False)
+    valid = batch.agent_mask[..., None, None].float()
+    current = tiny(use_map=False).eval().context(batch).origin
+    everything = tiny(use_map=False, scene_orig_all_past=True).eval().context(batch).origin
+    torch.testing.assert_close(current, (batch.current * valid[..., 0]).sum(1) / valid[..., 0].sum(1))
+    torch.testing.assert_close(everything, (batch.hist * valid).sum((1, 2)) / (valid.sum((1, 2)) * 4))
+    assert not torch.allclose(current, everything)
 
 
 def test_training_loss_backward_and_rotation() -> None:
@@ -202,7 +255,6 @@ def test_training_loss_backward_and_rotation() -> None:
     model = tiny().train()
     losses = model.loss(batch)
     assert set(losses) == {"loss", "mse", "kld", "sample"}
-    assert losses["kld"] >= 2.0 - 1e-6
     losses["loss"].backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters())
     # the augmentation turns positions (about the scene origin) and headings together; the map code comes
@@ -246,7 +298,6 @@ def test_dlow_gives_k_distinct_samples_and_trains_only_qnet(tmp_path) -> None:
     opt = torch.optim.Adam([g for group in dlow.param_groups(1e-2) for g in group["params"]], lr=1e-2)
     losses = dlow.loss(batch)
     assert set(losses) == {"loss", "kld", "diversity", "recon"}
-    assert losses["kld"] >= 10.0 - 1e-5
     losses["loss"].backward()
     assert all(p.grad is None for p in dlow.predictor.parameters())
     qnet = [p for n, p in dlow.named_parameters() if not n.startswith("predictor.")]
@@ -254,6 +305,26 @@ def test_dlow_gives_k_distinct_samples_and_trains_only_qnet(tmp_path) -> None:
     opt.step()
     for k, v in dlow.predictor.state_dict().items():
         torch.testing.assert_close(v, before[k])
+
+
+def test_dlow_kl_clamp_holds_in_the_loss(tmp_path) -> None:
+    """Codes z = 1 * eps + 0 against a N(0, 1) prior: the unclamped KL is 0, the loss reports the clamp."""
+    stage1 = tiny()
+    with torch.no_grad():
+        stage1.p_z_net.weight.zero_()
+        stage1.p_z_net.bias.zero_()
+    dlow = AgentFormerDLow(
+        predictor={**TINY, "use_map": True},
+        predictor_ckpt=_stage1_checkpoint(tmp_path, stage1),
+        num_samples=4,
+        qnet_mlp=[16],
+    )
+    with torch.no_grad():
+        for head, bias in ((dlow.q_A, 1.0), (dlow.q_b, 0.0)):
+            head.weight.zero_()
+            head.bias.fill_(bias)
+    batch = make_batch(2, agents_per_scene=[3, 2], hist_len=4, fut_len=6)
+    torch.testing.assert_close(dlow.train().loss(batch)["kld"], torch.tensor(10.0))
 
 
 def test_dlow_requires_checkpoint() -> None:

@@ -107,3 +107,57 @@ def test_float_image_made_under_inference_mode_is_not_reused_for_autograd():
     centers = batch.current.clone().requires_grad_(True)
     batch.maps.patches(centers, batch.heading[:, :, -1], size_px=10).sum().backward()
     assert centers.grad is not None
+
+
+def test_rotated_batch_keeps_every_map_lookup_of_the_unrotated_scene():
+    """A scene turned by `SceneBatch.rotated` is the same scene: heading-aligned patches, drivable checks
+    and relative geometry equal those of the original (Trajectron++'s rotation augmentation), while
+    positions and headings really turn."""
+    batch = make_batch(batch_size=2, num_agents=3, seed=4)
+    angle = torch.tensor([math.radians(90.0), math.radians(-135.0)])
+    turned = batch.rotated(angle)
+    cos, sin = math.cos(math.pi / 2), math.sin(math.pi / 2)
+    x, y = batch.hist[0].unbind(-1)
+    torch.testing.assert_close(turned.hist[0], torch.stack([cos * x - sin * y, sin * x + cos * y], -1))
+    torch.testing.assert_close(turned.heading, batch.heading + angle[:, None, None])
+    torch.testing.assert_close(turned.fut.norm(dim=-1), batch.fut.norm(dim=-1))
+    assert not torch.allclose(turned.fut, batch.fut)
+    centers, headings = batch.current, batch.heading[:, :, -1]
+    torch.testing.assert_close(
+        turned.maps.patches(turned.current, turned.heading[:, :, -1]),
+        batch.maps.patches(centers, headings),
+        atol=1e-4,
+        rtol=0,
+    )
+    points = batch.fut
+    assert torch.equal(turned.maps.is_drivable(turned.fut), batch.maps.is_drivable(points))
+    # rotations compose, and survive index / to
+    back = turned.rotated(-angle)
+    torch.testing.assert_close(back.hist, batch.hist, atol=1e-5, rtol=0)
+    torch.testing.assert_close(back.maps.rotation, torch.zeros(2))
+    assert torch.equal(turned.index([1]).maps.rotation, angle[1:])
+    assert torch.equal(turned.to("cpu").maps.rotation, angle)
+
+
+def test_rotation_augment_turns_each_scene_by_a_seeded_multiple_of_the_step():
+    from models.constant_velocity import ConstantVelocity
+    from trainers.module import TrajectoryModule
+
+    module = TrajectoryModule(ConstantVelocity(fut_len=12), num_samples=1, train_rotation_deg=15.0)
+    batch = make_batch(batch_size=16, num_agents=2, seed=1)
+    turned = module.rotation_augment(batch, (0, 3, 0))
+    assert torch.equal(turned.hist, module.rotation_augment(batch, (0, 3, 0)).hist)
+    assert not torch.equal(turned.hist, module.rotation_augment(batch, (1, 3, 0)).hist)
+    degrees = torch.rad2deg(turned.maps.rotation)
+    torch.testing.assert_close(degrees / 15, (degrees / 15).round(), atol=1e-4, rtol=0)
+    assert len(set((degrees.round() % 360).tolist())) > 4  # several angles over 16 scenes
+    torch.testing.assert_close(
+        turned.heading - batch.heading, turned.maps.rotation[:, None, None].expand_as(batch.heading)
+    )
+    seen = []
+    module.regime.losses = lambda predictor, b, key: (seen.append(b), ({"loss": torch.zeros(())}, {}))[1]
+    with pytest.warns(UserWarning, match="self.log"):  # no Trainer attached: logging is skipped
+        module.training_step(batch, 3)
+    assert torch.equal(seen[0].hist, turned.hist)  # the training step trains on the turned scenes
+    with pytest.raises(ValueError, match="data.train_rotation_deg"):
+        TrajectoryModule(ConstantVelocity(fut_len=12), num_samples=1, train_rotation_deg=0.0)

@@ -10,6 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parents[1]
 REGIMES = {
     "benign": [],
@@ -35,6 +37,7 @@ TINY = [
 ]
 
 
+@pytest.mark.slow
 def test_ddp_two_cpu_processes_every_regime(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
     runs = {}

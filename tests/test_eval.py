@@ -139,6 +139,7 @@ def test_search_star_is_not_blocked_by_future_only_violations():
     assert not physical_violated(perturbed, ones[:, :6], 0.5, PhysicalBounds()).any()
 
 
+@pytest.mark.slow
 def test_constant_velocity_on_generator(tmp_path):
     cfg = compose_config("eval", [*TINY, FIVE, "eval.max_batches=2"], output_dir=tmp_path)
     results = evaluate(cfg)
@@ -178,6 +179,7 @@ def test_constant_velocity_on_generator(tmp_path):
     assert 0 <= none["VR_candidates"] < 1
 
 
+@pytest.mark.slow
 def test_lstm_checkpoint_and_consecutive_frames(tmp_path):
     train_cfg = compose_config(
         "train",
@@ -236,6 +238,7 @@ def test_single_attack_from_the_attack_group(tmp_path):
     assert "steps: 3" in (tmp_path / "attacks.yaml").read_text()
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_nuscenes_val_constant_velocity(data_root, cache_dir, tmp_path):
     overrides = [

@@ -148,3 +148,19 @@ def test_wrong_root_and_missing_split_folder_name_the_key(tmp_path):
     root = _write_scene(tmp_path, _good_rows())
     with pytest.raises(DataError, match=r"data.test_split='test'.*use data.test_split=val"):
         NuScenesSource(root).files("test")
+
+
+def test_tune_and_fit_parts_split_a_folder_by_scene(tmp_path):
+    """`<folder>:tune` (every 10th scene in name order) and `<folder>:fit` (the rest) partition a folder,
+    so hyperparameters can be chosen on part of train and reported on val."""
+    for i in range(25):
+        _write_scene(tmp_path, _good_rows(), scene=f"scene-{i:04d}", split="train")
+    parts = {"train": "train:fit", "val": "train:tune", "test": "train"}
+    source = NuScenesSource(tmp_path, splits=parts, use_maps=False)
+    fit, tune, whole = (source.label_files(s) for s in ("train", "val", "test"))
+    assert [p.stem for p in tune] == ["scene-0009", "scene-0019"]
+    assert len(fit) == 23 and set(fit) | set(tune) == set(whole) and not set(fit) & set(tune)
+    records, _ = source.load("val")
+    assert {r.scene_name for r in records} == {"scene-0009", "scene-0019"}
+    with pytest.raises(DataError, match=r"data.val_split='train:holdout'.*'fit' or 'tune'"):
+        NuScenesSource(tmp_path, splits={**parts, "val": "train:holdout"}).label_files("val")

@@ -13,6 +13,7 @@ REPO = Path(__file__).resolve().parents[1]
 METRIC = "val/selection_minADE_5"  # the default objective: the selection criterion
 
 
+@pytest.mark.slow
 def test_two_trial_optuna_sweep_writes_results_and_summary(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_optuna_sweeper", reason="needs the sweep extra")
     sweep = tmp_path / "sweep"
@@ -126,6 +127,7 @@ def test_attack_steps_space_is_one_to_nine():
     assert (dist.low, dist.high) == (1, 9)
 
 
+@pytest.mark.slow
 def test_sweep_guard_runs_before_any_trial(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_optuna_sweeper", reason="needs the sweep extra")
     sweep = tmp_path / "sweep"

@@ -32,6 +32,7 @@ def test_fast_dev_run_adversarial_training(model, tmp_path):
     assert any(k.startswith("test_adv/") for k in metrics)
 
 
+@pytest.mark.slow
 def test_dlow_stage_trains_on_a_stage1_checkpoint(tmp_path):
     stage1 = compose_config(
         "train",
@@ -58,6 +59,7 @@ def test_dlow_stage_trains_on_a_stage1_checkpoint(tmp_path):
     assert not any(p.requires_grad for p in module.predictor.predictor.parameters())
 
 
+@pytest.mark.slow
 def test_default_run_writes_outputs_and_metric_keys(tmp_path):
     overrides = ["trainer.max_epochs=1", "data.num_train=64", "data.num_val=16", "data.num_test=16"]
     cfg = compose_config("train", overrides, output_dir=tmp_path)
@@ -78,6 +80,7 @@ def test_default_run_writes_outputs_and_metric_keys(tmp_path):
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
 
 
+@pytest.mark.slow
 def test_resume_from_last_checkpoint_continues_training(tmp_path):
     common = ["data.num_train=32", "data.num_val=8", "data.num_test=8", "data.batch_size=16", "logger=none"]
     first = compose_config("train", ["trainer.max_epochs=1", *common], output_dir=tmp_path / "a")
@@ -94,6 +97,7 @@ def test_resume_from_last_checkpoint_continues_training(tmp_path):
     assert state["epoch"] == 0
 
 
+@pytest.mark.slow
 def test_init_ckpt_fine_tunes_from_weights_with_a_fresh_schedule(tmp_path):
     common = ["data.num_train=32", "data.num_val=8", "data.num_test=8", "data.batch_size=16", "logger=none"]
     common += ["regime=benign", "robustness.attacks=[]"]
@@ -144,6 +148,7 @@ def test_constant_velocity_test_only_and_refuses_training(tmp_path):
         train(cfg)
 
 
+@pytest.mark.slow
 @pytest.mark.real_data
 def test_lstm_short_train_on_nuscenes_beats_constant_velocity(data_root, tmp_path):
     data = [

@@ -13,7 +13,6 @@ from models.trajectron import (
     LATENT_VALUES,
     Trajectron,
     unicycle_jacobians,
-    unicycle_rollout,
     unicycle_step,
 )
 from tests.factories import make_batch
@@ -114,9 +113,27 @@ def decoded_most_likely(model: Trajectron, batch: SceneBatch, node_type: str):
     return rows, node, x, controls
 
 
+def fine_unicycle(state: torch.Tensor, controls: torch.Tensor, dt: float, sub: int = 200) -> torch.Tensor:
+    """Positions [M, T, 2] of x' = v cos(phi), y' = v sin(phi), phi' = w, v' = a by the midpoint rule,
+    controls (w, a) [M, T, 2] held over each step: an integrator independent of the model's."""
+    x, y, phi, v = (c.clone() for c in state.unbind(-1))
+    h = dt / sub
+    out = []
+    for step in range(controls.shape[1]):
+        w, a = controls[:, step].unbind(-1)
+        for _ in range(sub):
+            phi_mid, v_mid = phi + w * h / 2, v + a * h / 2
+            x, y = x + v_mid * torch.cos(phi_mid) * h, y + v_mid * torch.sin(phi_mid) * h
+            phi, v = phi + w * h, v + a * h
+        out.append(torch.stack([x, y], -1))
+    return torch.stack(out, 1)
+
+
 def test_predictions_are_dynamically_consistent() -> None:
-    """Vehicle outputs: speed and heading recovered from consecutive predicted positions agree with the
-    integrated unicycle states; pedestrian outputs: displacements / dt are the velocity controls."""
+    """Most-likely outputs are the decoded control means integrated from the observed state: vehicles by
+    the unicycle from the current position, the observed speed |p_H - p_(H-1)| / dt and the observed
+    heading plus the learned correction (checked with an independent integrator); pedestrians as
+    velocities (displacement / dt = control)."""
     batch = mixed_batch()
     model = small_model().eval()
     with torch.no_grad():
@@ -126,30 +143,15 @@ def test_predictions_are_dynamically_consistent() -> None:
         dt = batch.dt
 
         rows, node, x, controls = decoded_most_likely(model, batch, "VEHICLE")
-        states = unicycle_rollout(model.models["VEHICLE"].initial_state(x, node), controls[:, 0], dt)
+        hist = batch.hist.reshape(b * n, -1, 2)[rows]
+        speed = (hist[:, -1] - hist[:, -2]).norm(dim=-1) / dt
+        observed = batch.heading[:, :, -1].reshape(-1)[rows]
+        correction = model.models["VEHICLE"].heading_correction(torch.cat([x, observed[:, None]], -1))
+        heading = observed + torch.tanh(correction).squeeze(-1)
         start = batch.current.reshape(b * n, 2)[rows]
-        positions = torch.cat([start[:, None], flat[rows]], 1)  # [M, T + 1, 2]
-        step = positions[:, 1:] - positions[:, :-1]
-        initial = model.models["VEHICLE"].initial_state(x, node)
-        heading = torch.cat([initial[:, None, 2], states[..., 2]], 1)
-        speed = torch.cat([initial[:, None, 3], states[..., 3]], 1)
-        # over one step with constant yaw rate w the chord points along the mean heading and has length
-        # (mean speed) * dt * sinc(w dt / 2); with acceleration the deviation stays below |a| |w| dt^3
-        w, a = controls[:, 0, :, 0], controls[:, 0, :, 1]
-        chord_heading = torch.atan2(step[..., 1], step[..., 0])
-        mid_heading = (heading[:, 1:] + heading[:, :-1]) / 2
-        heading_err = torch.atan2(
-            torch.sin(chord_heading - mid_heading), torch.cos(chord_heading - mid_heading)
-        )
-        mean_speed = (speed[:, 1:] + speed[:, :-1]) / 2
-        moving = mean_speed.abs() > 0.5
-        assert moving.any()
-        tol = (a.abs() * w.abs() * dt**2 / mean_speed.abs().clamp(min=0.5) + 1e-3)[moving]
-        assert (heading_err.abs()[moving] <= tol).all()
-        sinc = torch.sinc(w * dt / 2 / math.pi)
-        chord_speed = step.norm(dim=-1) / dt
-        assert torch.allclose(chord_speed[moving], (mean_speed.abs() * sinc)[moving], rtol=2e-2, atol=1e-3)
-        torch.testing.assert_close(flat[rows], states[..., :2] + start[:, None], atol=1e-4, rtol=0)
+        initial = torch.stack([start[:, 0], start[:, 1], heading, speed], -1)
+        assert (batch.hist_mask.reshape(b * n, -1)[rows][:, -2:]).all()  # both last steps observed
+        torch.testing.assert_close(flat[rows], fine_unicycle(initial, controls[:, 0], dt), atol=1e-3, rtol=0)
 
         rows, _, _, controls = decoded_most_likely(model, batch, "PEDESTRIAN")
         start = batch.current.reshape(b * n, 2)[rows]
@@ -288,6 +290,7 @@ def test_neighbours_influence_predictions() -> None:
 # --- loss, schedules, optimiser groups ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_loss_decreases_on_a_fixed_batch() -> None:
     batch = mixed_batch(with_maps=False)
     model = small_model(use_map=False)
@@ -326,12 +329,40 @@ def test_iteration_counter_and_annealing() -> None:
 
 
 def test_kl_floor_and_log_likelihood_clip() -> None:
-    batch = mixed_batch(with_maps=False)
-    model = small_model(use_map=False)
+    """Inputs where both bounds bind: q = p (zero latent heads: KL 0, floored at 0.07) and a decoder that
+    predicts the true constant velocity with tiny variance (per-step log-likelihood ~7.4 > 6, clipped)."""
+    dt, h, t = 0.5, 4, 6
+    steps = torch.arange(h + t, dtype=torch.float32)[:, None] * dt
+    velocity = torch.tensor([1.0, 0.5])
+    start = torch.tensor([[0.0, 0.0], [2.0, 1.0], [-1.0, 3.0]])
+    pos = start[:, None] + velocity * steps  # [3, H + T, 2]
+    ones = torch.ones(1, 3, dtype=torch.bool)
+    batch = SceneBatch(
+        hist=pos[None, :, :h],
+        hist_mask=torch.ones(1, 3, h, dtype=torch.bool),
+        fut=pos[None, :, h:],
+        fut_mask=torch.ones(1, 3, t, dtype=torch.bool),
+        agent_mask=ones,
+        pred_mask=ones,
+        heading=torch.zeros(1, 3, h),
+        agent_type=torch.full((1, 3), PEDESTRIAN),
+        origin=torch.zeros(1, 2),
+        dt=dt,
+    )
+    torch.manual_seed(0)
+    model = Trajectron(fut_len=t, node_types=["PEDESTRIAN"]).eval()
+    sub = model.models["PEDESTRIAN"]
+    with torch.no_grad():
+        for head in (sub.posterior, sub.prior, sub.control_mean, sub.control_log_sigma, sub.control_corr):
+            head.weight.zero_()
+            head.bias.zero_()
+        sub.control_mean.bias.copy_(velocity)  # single integrator: the control is the velocity
+        sub.control_log_sigma.bias.fill_(-8.0)
     out = model.loss(batch)
-    assert float(out["kl"]) >= 2 * 0.07 - 1e-6  # two node types, each floored at 0.07
-    # per agent, the clipped per-step log-likelihoods sum to at most 6 * T (two node types here)
-    assert float(out["nll"]) >= -2 * 6.0 * batch.fut_len
+    torch.testing.assert_close(out["kl"], torch.tensor(0.07))
+    torch.testing.assert_close(out["nll"], torch.tensor(-6.0 * t))
+    model.log_likelihood_clip = 100.0
+    assert float(model.loss(batch)["nll"]) < -7.0 * t  # the unclipped value lies above the clip
 
 
 def test_param_groups_give_the_map_encoder_its_own_lr() -> None:
@@ -430,3 +461,235 @@ def test_varying_agents_reuses_fixed_map_codes_exactly() -> None:
     torch.testing.assert_close(fast_out, full_out, atol=1e-4, rtol=0)
     torch.testing.assert_close(fast_grad[:, 0], full_grad[:, 0], atol=1e-4, rtol=1e-4)
     assert model._fixed_maps == {}
+
+
+# --- fidelity to the original release (official int_ee_me config, trajectron/model/mgcvae.py) -----------
+
+
+def test_map_cnn_sees_patches_in_minus_one_to_one() -> None:
+    """The original feeds `map * 2 - 1` to the CNN: non-drivable pixels are -1, drivable ones +1."""
+    batch = mixed_batch(with_maps=True)
+    model = small_model(use_map=True).eval()
+    seen = []
+    model.models["VEHICLE"].map_encoder.convs[0].register_forward_hook(lambda m, i, o: seen.append(i[0]))
+    with torch.no_grad():
+        model(batch, mode="most_likely")
+    patches = seen[0]
+    assert float(patches.min()) == -1.0 and float(patches.max()) == 1.0
+
+
+def test_future_encoder_gives_the_posterior_the_final_h_and_c_of_both_directions() -> None:
+    """q(z|x, y) reads [h_f, h_b, c_f, c_b] (128-d): the original's `unpack_RNN_state` of a bidirectional
+    nn.LSTM whose forward state starts from the present state and whose backward state starts at zero."""
+    batch = mixed_batch(with_maps=False)
+    model = small_model(use_map=False).eval()
+    sub = model.models["VEHICLE"]
+    rows = model._rows(batch, "VEHICLE", batch.fut_mask.all(-1))
+    node = model._features(batch, rows, "VEHICLE")
+    b, n = batch.agent_mask.shape
+    future = (batch.fut - batch.current[:, :, None]).reshape(b * n, batch.fut_len, 2)[rows] / 80.0
+    mask = torch.ones(future.shape[:2], dtype=torch.bool)
+    code = sub.encode_future(node, future, mask)
+    assert code.shape == (rows.numel(), 128)
+    assert sub.posterior.in_features == sub.x_dim + 128
+
+    lstm = torch.nn.LSTM(2, 32, batch_first=True, bidirectional=True)
+    with torch.no_grad():
+        for suffix, cell in (("", sub.future_fwd.cell), ("_reverse", sub.future_bwd.cell)):
+            for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"):
+                getattr(lstm, f"{name}_l0{suffix}").copy_(getattr(cell, name))
+        present = node["present"]
+        h0 = torch.stack([sub.future_h0(present), torch.zeros(rows.numel(), 32)])
+        c0 = torch.stack([sub.future_c0(present), torch.zeros(rows.numel(), 32)])
+        _, (h_n, c_n) = lstm(future, (h0, c0))
+        unpacked = torch.cat([h_n, c_n], 0).permute(1, 0, 2).reshape(rows.numel(), -1)
+    torch.testing.assert_close(code, unpacked, atol=1e-6, rtol=1e-5)
+
+
+def two_vehicles_and_a_pedestrian() -> SceneBatch:
+    """Agents 0 and 1: vehicles at different constant velocities and headings; agent 2: a pedestrian.
+    Every agent is within every attention radius of every other."""
+    h, t, dt = 4, 6, 0.5
+    steps = torch.arange(h + t, dtype=torch.float32)[:, None] * dt
+    vel = torch.tensor([[6.0, 0.0], [3.0, 4.0], [0.0, 1.0]])  # m/s
+    start = torch.tensor([[0.0, 0.0], [0.0, 5.0], [2.0, -3.0]])
+    pos = start[:, None] + vel[:, None] * steps  # [3, H + T, 2]
+    heading = torch.atan2(vel[:, 1], vel[:, 0])[:, None].expand(-1, h)
+    ones = torch.ones(1, 3, dtype=torch.bool)
+    return SceneBatch(
+        hist=pos[None, :, :h],
+        hist_mask=torch.ones(1, 3, h, dtype=torch.bool),
+        fut=pos[None, :, h:],
+        fut_mask=torch.ones(1, 3, t, dtype=torch.bool),
+        agent_mask=ones,
+        pred_mask=ones,
+        heading=heading[None].clone(),
+        agent_type=torch.tensor([[0, 0, PEDESTRIAN]]),
+        origin=torch.zeros(1, 2),
+        dt=dt,
+    )
+
+
+def test_neighbour_states_are_relative_to_the_node_on_shared_dimensions() -> None:
+    """The original subtracts the node's current state from its neighbours' on the dimensions both types
+    share: position, velocity, acceleration, and for vehicle-vehicle edges heading and heading rate."""
+    batch = two_vehicles_and_a_pedestrian()
+    model = small_model(use_map=False, fut_len=6).eval()
+    vel = torch.tensor([[6.0, 0.0], [3.0, 4.0], [0.0, 1.0]])
+    heading = torch.atan2(vel[:, 1], vel[:, 0])
+    node = model._features(batch, torch.tensor([0]), "VEHICLE")  # vehicle 0 as the node
+    vv = node["neighbours_VEHICLE"][0, -1]  # its one vehicle neighbour (1), current step
+    torch.testing.assert_close(vv[:2], (batch.current[0, 1] - batch.current[0, 0]) / 30.0)
+    torch.testing.assert_close(vv[2:4], (vel[1] - vel[0]) / 15.0)  # velocity relative, vehicle std
+    torch.testing.assert_close(vv[4:6], torch.zeros(2))  # constant velocities: no relative acceleration
+    torch.testing.assert_close(vv[6], (heading[1] - heading[0]) / math.pi)
+    vp = node["neighbours_PEDESTRIAN"][0, -1]  # the pedestrian seen from vehicle 0: 6 dims
+    assert vp.shape == (6,)
+    torch.testing.assert_close(vp[2:4], (vel[2] - vel[0]) / 2.0)  # pedestrian velocity std 2 m/s
+    ped = model._features(batch, torch.tensor([2]), "PEDESTRIAN")
+    pv = ped["neighbours_VEHICLE"][0, -1]  # both vehicles seen from the pedestrian: 8 dims, summed
+    torch.testing.assert_close(pv[2:4], (vel[0] + vel[1] - 2 * vel[2]) / 15.0)
+    # a pedestrian has no heading: the vehicles' headings enter as they are (sum of the two)
+    torch.testing.assert_close(pv[6], (heading[0] + heading[1]) / math.pi)
+
+
+def test_latent_logits_are_clipped_in_training_only() -> None:
+    model = small_model(use_map=False)
+    model.iteration.fill_(0)  # clip 0.05 at the start of the schedule
+    logits = torch.linspace(-3.0, 3.0, LATENT_VALUES)[None]
+    model.train()
+    assert float(model.clip_logits(logits).abs().max()) == pytest.approx(model.current_logit_clip())
+    model.eval()
+    torch.testing.assert_close(model.clip_logits(logits), logits - logits.mean())
+
+
+def test_dropout_follows_the_edge_influence_attention() -> None:
+    """In training the combined edge influence (the first 32 entries of x) is dropped out (p 0.25) after
+    the attention, as in the original; dropout before it alone would zero far fewer entries."""
+    batch = mixed_batch(with_maps=False)
+    batch = batch.replace(hist=batch.hist * 0.2)  # everybody within every radius: no all-zero encodings
+    model = small_model(use_map=False).train()
+    rows = model._rows(batch, "VEHICLE")
+    node = model._features(batch, rows, "VEHICLE")
+    assert node["has_VEHICLE"].all() and node["has_PEDESTRIAN"].all()
+    torch.manual_seed(0)
+    zeros = torch.stack(
+        [(model.models["VEHICLE"].encode(node)[:, :32] == 0).float().mean() for _ in range(200)]
+    )
+    assert 0.2 < float(zeros.mean()) < 0.3
+
+
+def test_sampled_outputs_integrate_a_fresh_draw_not_the_fed_back_controls() -> None:
+    """The original feeds one draw of each step's control Gaussian back to the decoder and integrates
+    another (`a_dist.rsample()`); the integrated controls are still distributed as N(mean, cov)."""
+    batch = mixed_batch(with_maps=False)
+    model = small_model(use_map=False).eval()
+    sub = model.models["PEDESTRIAN"]
+    decoded = []
+    original_decode = sub.decode
+
+    def recording_decode(*args, **kwargs):
+        out = original_decode(*args, **kwargs)
+        decoded.append(out)
+        return out
+
+    sub.decode = recording_decode
+    with torch.no_grad():
+        torch.manual_seed(0)
+        samples = model(batch, num_samples=400, mode="z_mode").samples  # one z per agent: one mean path
+    mean, cov, fed_back = decoded[0]
+    rows = model._rows(batch, "PEDESTRIAN")
+    b, n = batch.agent_mask.shape
+    start = batch.current.reshape(b * n, 1, 1, 2)[rows]
+    positions = torch.cat([start.expand(-1, 400, 1, -1), samples.reshape(b * n, 400, -1, 2)[rows]], 2)
+    controls = (positions[:, :, 1:] - positions[:, :, :-1]) / batch.dt  # single integrator: velocities
+    assert (controls - fed_back).abs().max() > 1e-2  # not the fed-back draw
+    # standardised residuals of the integrated controls: zero mean, unit variance per coordinate
+    chol = torch.linalg.cholesky(cov + 1e-9 * torch.eye(2))
+    white = torch.linalg.solve_triangular(chol, (controls - mean)[..., None], upper=False).squeeze(-1)
+    assert float(white.mean().abs()) < 0.02
+    torch.testing.assert_close(white.reshape(-1, 2).var(0), torch.ones(2), atol=0.05, rtol=0)
+
+
+def test_test_time_modes_follow_the_original_flags() -> None:
+    """gmm_mode: control means (deterministic given z); z_mode: one z for every sample; most_likely: both;
+    full_dist: all 25 latent values decoded for every sample."""
+    batch = mixed_batch(with_maps=False)
+    model = small_model(use_map=False).eval()
+    sub = model.models["VEHICLE"]
+    latents = []
+    original_decode = sub.decode
+
+    def recording_decode(x, present, z, sample):
+        latents.append((z, sample))
+        return original_decode(x, present, z, sample)
+
+    sub.decode = recording_decode
+    with torch.no_grad():
+        ml = model(batch, mode="most_likely").samples
+        torch.manual_seed(0)
+        z_mode = model(batch, num_samples=8, mode="z_mode").samples
+        z, sample = latents[-1]
+        assert sample and (z == z[:, :1]).all()  # the most likely z for every sample, controls sampled
+        spread = (z_mode - z_mode[:, :, :1]).abs().amax(dim=(2, 3, 4))
+        assert (spread[batch.agent_mask] > 0).all()
+        torch.manual_seed(0)
+        gmm = model(batch, num_samples=8, mode="gmm_mode").samples
+        z, sample = latents[-1]
+        assert not sample
+        same_z = (z[:, :, None] == z[:, None]).all(-1)  # [M, K, K]
+        rows = model._rows(batch, "VEHICLE")
+        b, n = batch.agent_mask.shape
+        paths = gmm.reshape(b * n, 8, -1)[rows]
+        gap = (paths[:, :, None] - paths[:, None]).abs().amax(-1)
+        assert (gap[same_z] < 1e-5).all()  # the same z gives the same (mean) trajectory
+        most_likely_z = sub.prior_logits(sub.encode(model._features(batch, rows, "VEHICLE"))).argmax(-1)
+        hit = (z.argmax(-1) == most_likely_z[:, None]).nonzero()
+        assert hit.numel() > 0
+        ml_paths = ml.reshape(b * n, 1, -1)[rows]
+        torch.testing.assert_close(paths[hit[:, 0], hit[:, 1]], ml_paths[hit[:, 0], 0], atol=1e-5, rtol=0)
+        torch.manual_seed(0)
+        full = model(batch, num_samples=3, mode="full_dist").samples
+        z, sample = latents[-1]
+        assert full.shape[2] == 3 and z.shape[1] == 3 * LATENT_VALUES and sample
+        torch.testing.assert_close(z.sum(1), torch.full((z.shape[0], LATENT_VALUES), 3.0))
+    with pytest.raises(ValueError, match="model.predict_mode"):
+        Trajectron(fut_len=6, predict_mode="best")
+
+
+def test_full_dist_first_step_is_the_prior_weighted_mixture() -> None:
+    """full_dist: each step's control is drawn from the 25-component mixture weighted by p(z|x); the first
+    step's mean over many samples is the p-weighted mean of the components' first-step means."""
+    batch = mixed_batch(with_maps=False).index([0])
+    batch = batch.replace(agent_type=torch.full_like(batch.agent_type, PEDESTRIAN))
+    torch.manual_seed(0)
+    model = Trajectron(fut_len=6, node_types=["PEDESTRIAN"]).eval()
+    sub = model.models["PEDESTRIAN"]
+    rows = model._rows(batch, "PEDESTRIAN")
+    k = 400
+    with torch.no_grad():
+        node = model._features(batch, rows, "PEDESTRIAN")
+        x = sub.encode(node)
+        p = torch.softmax(model.clip_logits(sub.prior_logits(x)), -1)  # [M, 25]
+        z = torch.eye(LATENT_VALUES).expand(rows.numel(), -1, -1)
+        mean, _, _ = sub.decode(x, node["present"], z, sample=False)
+        expected = (p[..., None] * mean[:, :, 0]).sum(1)  # [M, 2]
+        torch.manual_seed(0)
+        samples = model(batch, num_samples=k, mode="full_dist").samples
+    b, n = batch.agent_mask.shape
+    start = batch.current.reshape(b * n, 1, 2)[rows]
+    first = (samples.reshape(b * n, k, -1, 2)[rows, :, 0] - start) / batch.dt  # [M, K, 2] velocities
+    standard_error = first.std(1) / math.sqrt(k)
+    assert ((first.mean(1) - expected).abs() <= 4 * standard_error).all()
+    # per-step component draws: the first-step spread includes the spread of the component means
+    between = (p[..., None] * (mean[:, :, 0] - expected[:, None]) ** 2).sum(1)
+    assert (first.var(1) >= 0.8 * between).all()
+
+
+def test_recipes_clip_gradients_by_value_and_rotate_scenes_like_the_original() -> None:
+    from tests.helpers import compose_config
+
+    for experiment in ("trajectron_nuscenes", "trajectron_eth"):
+        cfg = compose_config("train", [f"experiment={experiment}"])
+        assert cfg.trainer.gradient_clip_algorithm == "value" and cfg.trainer.gradient_clip_val == 1.0
+        assert cfg.data.train_rotation_deg == 15

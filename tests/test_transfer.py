@@ -52,6 +52,7 @@ def eval_cfg(tmp_path, *extra):
     )
 
 
+@pytest.mark.slow
 def test_diagonal_equals_white_box_eval(checkpoints, tmp_path):
     ckpts, _ = checkpoints
     cfg = eval_cfg(tmp_path, "+attack_overrides.opt_init.steps=3")

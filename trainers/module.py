@@ -33,7 +33,7 @@ from data.batch import SceneBatch
 from models.base import Predictor
 from trainers.metrics import TrajectoryMetrics
 from trainers.plotting import plot_scenes
-from trainers.regimes import EVAL, EVAL_CLEAN, NOISE, Benign, Regime, derive_seed
+from trainers.regimes import EVAL, EVAL_CLEAN, NOISE, ROTATE, Benign, Regime, derive_seed
 
 STAGES = ("val", "test")
 # per-scene attack diagnostics averaged over the attacked scenes ("attacked": over all scenes)
@@ -60,8 +60,12 @@ class TrajectoryModule(L.LightningModule):
         model_config: dict | None = None,
         figure_scenes: int = 4,
         regime: Regime | None = None,
+        train_rotation_deg: float | None = None,
     ) -> None:
         super().__init__()
+        if train_rotation_deg is not None and not 0 < train_rotation_deg <= 360:
+            raise ValueError(f"data.train_rotation_deg must be in (0, 360] or null, got {train_rotation_deg}")
+        self.train_rotation_deg = train_rotation_deg
         self.save_hyperparameters(ignore=["predictor", "optimizer", "scheduler", "regime"])
         self.predictor = predictor
         self.num_samples = num_samples
@@ -90,6 +94,8 @@ class TrajectoryModule(L.LightningModule):
 
     def training_step(self, batch: SceneBatch, batch_idx: int) -> Tensor:
         key = (self.current_epoch, batch_idx, self.global_rank)
+        if self.train_rotation_deg is not None:
+            batch = self.rotation_augment(batch, key)
         with isolate_rng():
             torch.manual_seed(derive_seed(self.regime.seed, NOISE, *key))
             losses, info = self.regime.losses(self.predictor, batch, key)
@@ -98,6 +104,14 @@ class TrajectoryModule(L.LightningModule):
         for name, value in info.items():
             self.log(f"train_{self.regime.name}/{name}", value, batch_size=batch.batch_size)
         return losses["loss"]
+
+    def rotation_augment(self, batch: SceneBatch, key: tuple[int, int, int]) -> SceneBatch:
+        """Each training scene turned about its frame's origin by a multiple of `train_rotation_deg`,
+        drawn per scene from a seed derived from the step (Trajectron++'s `augment`: multiples of 15°)."""
+        g = torch.Generator().manual_seed(derive_seed(self.regime.seed, ROTATE, *key))
+        choices = max(int(360 // self.train_rotation_deg), 1)
+        steps = torch.randint(0, choices, (batch.batch_size,), generator=g)
+        return batch.rotated(torch.deg2rad(steps * self.train_rotation_deg).to(batch.device))
 
     def _evaluate(self, batch: SceneBatch, batch_idx: int, metrics: TrajectoryMetrics) -> Tensor:
         """Clean predictions, their latent draws seeded by the batch: validating a checkpoint again (or

@@ -54,7 +54,7 @@ StepKey = tuple[int, int, int]  # (epoch, batch index, global rank)
 # worst attacked minADE_K over the validation attacks) / 2
 SELECTIONS = ("clean", "robust")
 # purposes of derived seeds
-NOISE, FRACTION, AUGMENT, EVAL, ATTACK, EVAL_CLEAN, CONSISTENCY = 1, 2, 3, 4, 5, 6, 9
+NOISE, FRACTION, AUGMENT, EVAL, ATTACK, EVAL_CLEAN, CONSISTENCY, ROTATE = 1, 2, 3, 4, 5, 6, 9, 10
 
 
 def _with_option(attack: Attack, name: str, value, key: str) -> Attack:

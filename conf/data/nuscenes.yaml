@@ -16,6 +16,7 @@ batch_size: 32
 eval_batch_size: 32
 num_workers: 0
 bucket_by_agents: false
+train_rotation_deg: null  # training scenes turned by a random multiple of this (degrees); Trajectron++: 15
 max_train_records: null
 source:
   _target_: data.nuscenes.NuScenesSource

@@ -17,6 +17,15 @@ data:
 model:
   use_heading: false
   use_map: false
+  # per fold, as the original's cfg/eth_ucy/<fold>/<fold>_agentformer_pre.yml
+  traj_scale: ${agentformer_eth_folds.${data.fold}.traj_scale}
+  scene_orig_all_past: ${agentformer_eth_folds.${data.fold}.scene_orig_all_past}
+agentformer_eth_folds:
+  eth: {traj_scale: 2.0, scene_orig_all_past: true}
+  hotel: {traj_scale: 1.0, scene_orig_all_past: true}
+  univ: {traj_scale: 1.0, scene_orig_all_past: true}
+  zara1: {traj_scale: 1.0, scene_orig_all_past: false}
+  zara2: {traj_scale: 1.0, scene_orig_all_past: true}
 optim:
   lr: 1.0e-3
   scheduler:

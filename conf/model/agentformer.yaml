@@ -15,6 +15,8 @@ dec_mlp: [512, 256]
 map_dim: 32
 map_patch_px: 100
 traj_scale: 10.0
+# scene origin: the mean of every agent's whole history (true) or of the current positions (false)
+scene_orig_all_past: false
 # free bits: the per-scene KL is clamped from below at this value
 kl_clip: 2.0
 # random rotation of each training scene about its origin

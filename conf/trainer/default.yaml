@@ -7,6 +7,7 @@ devices: 1
 inference_mode: false
 log_every_n_steps: 10
 gradient_clip_val: null
+gradient_clip_algorithm: norm  # norm | value (Trajectron++ recipes: value, as the original)
 accumulate_grad_batches: 1
 precision: 32-true
 check_val_every_n_epoch: 1
