@@ -129,7 +129,8 @@ def scored_loader(cfg: DictConfig, extra_history: int = 0) -> DataLoader:
     return datamodule.test_dataloader() if split == "test" else datamodule.val_dataloader()
 
 
-def _tensorboard(cfg: DictConfig) -> TensorBoardLogger | None:
+def tensorboard_logger(cfg: DictConfig) -> TensorBoardLogger | None:
+    """The TensorBoard logger of `cfg.logger`, if one is configured (figures go there)."""
     for conf in (cfg.get("logger") or {}).values():
         if conf is not None:
             logger = instantiate(conf)
@@ -154,7 +155,7 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     (output_dir / "attacks.yaml").write_text(OmegaConf.to_yaml(resolved))
     attacks = {name: instantiate(c) for name, c in configs.items()}
     predictor = build_predictor(cfg)
-    tb = _tensorboard(cfg)
+    tb = tensorboard_logger(cfg)
     groups: dict[int, dict] = {}
     for name, attack in attacks.items():
         groups.setdefault(getattr(attack, "num_frames", 1), {})[name] = attack
