@@ -309,6 +309,11 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         adv = NoAttack(agent="closest")(None, batch).adv_index
         ego = select_ego(batch, adv)
         base = World.from_batch(batch, ego, adv, h, batch_sizes(batch, sizes))
+        ids = (
+            batch.agent_id
+            if batch.agent_id is not None
+            else torch.arange(batch.num_agents).expand(len(idx), -1)
+        )
         worlds: dict[str, World] = {}
         for name, attack in attacks.items():
             if not any(name in plan_rows[loop] for loop in loop_names):
@@ -333,32 +338,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
                     rollout = simulate(world, predictor, planner, starts[loop], steps, loop == "closed", k)
                     seconds[key] += time.perf_counter() - t1
                     ev = events(world, rollout)
-                    ids = (
-                        batch.agent_id
-                        if batch.agent_id is not None
-                        else torch.arange(batch.num_agents).expand(batch.batch_size, -1)
-                    )
-                    for i in range(batch.batch_size):
-                        agent = int(ev["collision_agent"][i])
-                        records.append(
-                            {
-                                "run": key,
-                                "scene": batch.scene_name[i],
-                                "frame": int(batch.frame[i]),
-                                "ego_id": int(ids[i, ego[i]]),
-                                "adv_id": int(ids[i, adv[i]]),
-                                "collision": bool(ev["collision"][i]),
-                                "collision_time": None if agent < 0 else float(ev["collision_time"][i]),
-                                "collision_agent_id": None if agent < 0 else int(ids[i, agent]),
-                                "collision_adv": bool(ev["collision_adv"][i]),
-                                "collision_rear": bool(ev["collision_rear"][i]),
-                                "offroad": bool(ev["offroad"][i]),
-                                "offroad_time": float(ev["offroad_time"][i]) if ev["offroad"][i] else None,
-                                "hard_brake": bool(ev["hard_brake"][i]),
-                                "min_acc": round(float(ev["min_acc"][i]), 3),
-                                "predictor_calls": rollout.predictor_calls,
-                            }
-                        )
+                    records += scene_records(key, batch, ids, ego, adv, ev, rollout.predictor_calls)
                     if isinstance(attacks[name], NoAttack):
                         benign_events[(pname, loop)] = ev
                     benign = benign_events.get((pname, loop))
@@ -396,6 +376,35 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     print((out / "planning.md").read_text())
     print(f"Planning outputs: {out.resolve()} (planning.json, planning.md, figures/, tensorboard/)")
     return result
+
+
+def scene_records(
+    key: str, batch: SceneBatch, ids: Tensor, ego: Tensor, adv: Tensor, ev: dict[str, Tensor], calls: int
+) -> list[dict]:
+    """planning.json's record of every scene of one run (agent indices given as track ids `ids`)."""
+    records = []
+    for i in range(batch.batch_size):
+        agent = int(ev["collision_agent"][i])
+        records.append(
+            {
+                "run": key,
+                "scene": batch.scene_name[i],
+                "frame": int(batch.frame[i]),
+                "ego_id": int(ids[i, ego[i]]),
+                "adv_id": int(ids[i, adv[i]]),
+                "collision": bool(ev["collision"][i]),
+                "collision_time": None if agent < 0 else float(ev["collision_time"][i]),
+                "collision_agent_id": None if agent < 0 else int(ids[i, agent]),
+                "collision_adv": bool(ev["collision_adv"][i]),
+                "collision_rear": bool(ev["collision_rear"][i]),
+                "offroad": bool(ev["offroad"][i]),
+                "offroad_time": float(ev["offroad_time"][i]) if ev["offroad"][i] else None,
+                "hard_brake": bool(ev["hard_brake"][i]),
+                "min_acc": round(float(ev["min_acc"][i]), 3),
+                "predictor_calls": calls,
+            }
+        )
+    return records
 
 
 def summarise(records: list[dict], scenes: int) -> dict[str, dict]:

@@ -75,6 +75,11 @@ class RasterMap:
 
         Points outside the raster count as not drivable.
         """
+        return self.is_set(points, DRIVABLE)
+
+    def is_set(self, points: Tensor, channel: int) -> Tensor:
+        """Bool [B, ...]: is the nearest pixel of each point [B, ..., 2] set in `channel` (outside the
+        raster: False)."""
         b = points.shape[0]
         rc = torch.round(self.pixel_coords(points.detach())).long()  # [B, ..., 2]
         flat = rc.reshape(b, -1, 2)
@@ -82,9 +87,9 @@ class RasterMap:
         inside = (flat >= 0).all(-1) & (flat < size).all(-1)
         rows = flat[..., 0].clamp(0, self.image.shape[2] - 1)
         cols = flat[..., 1].clamp(0, self.image.shape[3] - 1)
-        drivable = self.image[:, DRIVABLE]  # [B, R, C]
-        idx = rows * drivable.shape[2] + cols
-        values = torch.gather(drivable.reshape(b, -1), 1, idx)
+        layer = self.image[:, channel]  # [B, R, C]
+        idx = rows * layer.shape[2] + cols
+        values = torch.gather(layer.reshape(b, -1), 1, idx)
         return ((values > 0) & inside).reshape(points.shape[:-1])
 
     def patches(

@@ -10,7 +10,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from data.batch import DRIVABLE, LANE_DIVIDER, ROAD_DIVIDER, RasterMap
+from advdo.dynamics import wrap_angle
+from data.batch import LANE_DIVIDER, ROAD_DIVIDER, RasterMap
 
 CAR_SIZE = (4.6, 1.9)  # (length, width) in m when a box size is unknown: a typical passenger car
 NUM_DISCS = 3
@@ -78,6 +79,17 @@ def clearance(c1: Tensor, h1: Tensor, s1: Tensor, c2: Tensor, h2: Tensor, s2: Te
     return dist.flatten(-2).amin(-1) - r1 - r2
 
 
+def interpolate_steps(x: Tensor, f: int, dim: int, angle: bool = False) -> Tensor:
+    """Linear interpolation of x along `dim` from J to (J - 1) f + 1 steps (angles: along the shorter
+    way round)."""
+    x = x.movedim(dim, -1)
+    a, b = x[..., :-1], x[..., 1:]
+    diff = wrap_angle(b - a) if angle else b - a
+    w = torch.arange(f, dtype=x.dtype, device=x.device) / f
+    dense = (a[..., None] + w * diff[..., None]).flatten(-2)
+    return torch.cat([dense, x[..., -1:]], -1).movedim(-1, dim)
+
+
 def path_headings(points: Tensor, start: Tensor, mask: Tensor | None = None) -> Tensor:
     """Headings [..., J] along positions [..., J, 2]: point 0 has heading `start` [...], point j the
     direction of the displacement from point j - 1. Displacements shorter than STILL_STEP, or touching an
@@ -92,22 +104,6 @@ def path_headings(points: Tensor, start: Tensor, mask: Tensor | None = None) -> 
     return torch.cat([start[..., None], torch.gather(values, -1, last)], -1)
 
 
-def raster_values(maps: RasterMap, points: Tensor, channel: int) -> Tensor:
-    """Bool [B, ...]: is the nearest pixel of each point [B, ..., 2] set in `channel` (outside: False)."""
-    b = points.shape[0]
-    rc = torch.round(maps.pixel_coords(points.detach())).long().reshape(b, -1, 2)
-    inside = (rc >= 0).all(-1) & (rc < maps.size.view(b, 1, 2)).all(-1)
-    rows = rc[..., 0].clamp(0, maps.image.shape[2] - 1)
-    cols = rc[..., 1].clamp(0, maps.image.shape[3] - 1)
-    image = maps.image[:, channel].reshape(b, -1)
-    values = torch.gather(image, 1, rows * maps.image.shape[3] + cols)
-    return ((values > 0) & inside).reshape(points.shape[:-1])
-
-
 def lane_boundary(maps: RasterMap, points: Tensor) -> Tensor:
     """Bool [B, ...]: off the drivable area or on a road or lane divider (the edges of a lane)."""
-    return (
-        ~raster_values(maps, points, DRIVABLE)
-        | raster_values(maps, points, ROAD_DIVIDER)
-        | raster_values(maps, points, LANE_DIVIDER)
-    )
+    return ~maps.is_drivable(points) | maps.is_set(points, ROAD_DIVIDER) | maps.is_set(points, LANE_DIVIDER)

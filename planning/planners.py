@@ -28,7 +28,7 @@ from torch import Tensor
 from advdo.bounds import PhysicalBounds
 from advdo.dynamics import inverse, rollout
 from data.batch import RasterMap
-from planning.geometry import box_corners, clearance, path_headings
+from planning.geometry import box_corners, clearance, interpolate_steps, path_headings
 from planning.route import Route
 
 CURVATURE_SCALE = 0.05  # 1/m per unit of the MPC's scaled curvature
@@ -63,9 +63,7 @@ def predicted_paths(inp: PlanningInput, substeps: int) -> tuple[Tensor, Tensor]:
     path = torch.cat([start, inp.samples], 3)  # [B, N, K, T+1, 2]
     heading = path_headings(path, inp.current_heading[:, :, None].expand(b, n, k))
     if substeps > 1:
-        w = torch.arange(substeps, dtype=path.dtype, device=path.device) / substeps
-        dense = path[:, :, :, :-1, None] + w[:, None] * (path[:, :, :, 1:, None] - path[:, :, :, :-1, None])
-        path = torch.cat([dense.flatten(3, 4), path[:, :, :, -1:]], 3)
+        path = interpolate_steps(path, substeps, dim=3)
         heading = torch.cat([heading[..., :-1].repeat_interleave(substeps, -1), heading[..., -1:]], -1)
     return path, heading
 

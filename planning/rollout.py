@@ -26,9 +26,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from advdo.dynamics import wrap_angle
 from data.batch import SceneBatch
-from planning.geometry import CAR_SIZE, boxes_overlap, path_headings
+from planning.geometry import CAR_SIZE, boxes_overlap, interpolate_steps, path_headings
 from planning.planners import PlanningInput
 from planning.route import Route, build_route
 
@@ -178,16 +177,6 @@ def simulate(
     return Rollout(states=torch.stack(executed, 1), start=start, predictor_calls=calls)
 
 
-def _dense(x: Tensor, f: int, angle: bool = False) -> Tensor:
-    """Linear interpolation along dim 2 of x [B, N, J, ...] to (J - 1) f + 1 steps."""
-    w = torch.arange(f, dtype=x.dtype, device=x.device) / f
-    a, b = x[:, :, :-1], x[:, :, 1:]
-    diff = wrap_angle(b - a) if angle else b - a
-    w = w.view(1, 1, 1, f, *([1] * (x.dim() - 3)))
-    dense = (a.unsqueeze(3) + w * diff.unsqueeze(3)).flatten(2, 3)
-    return torch.cat([dense, x[:, :, -1:]], 2)
-
-
 def events(world: World, rollout: Rollout, substeps: int = 5) -> dict[str, Tensor]:
     """Per scene [B]: collision (bool), collision_time (s after the start; nan), collision_agent (index;
     -1), collision_adv (with the adversarial agent), collision_rear (the other agent's centre behind the
@@ -202,9 +191,10 @@ def events(world: World, rollout: Rollout, substeps: int = 5) -> dict[str, Tenso
     head = world.heading[:, :, frames]
     if pos.shape[2] < j:
         raise ValueError(f"rollout of {j - 1} steps from frame {start} is longer than the world's track")
-    ego_pos = _dense(states[:, None, :, :2], substeps)  # [B, 1, J', 2]
-    ego_head = _dense(states[:, None, :, 2], substeps, angle=True)
-    agent_pos, agent_head = _dense(pos, substeps), _dense(head, substeps, angle=True)
+    ego_pos = interpolate_steps(states[:, None, :, :2], substeps, dim=2)  # [B, 1, J', 2]
+    ego_head = interpolate_steps(states[:, None, :, 2], substeps, dim=2, angle=True)
+    agent_pos = interpolate_steps(pos, substeps, dim=2)
+    agent_head = interpolate_steps(head, substeps, dim=2, angle=True)
     seen = mask[:, :, :-1] & mask[:, :, 1:]
     seen = torch.cat([seen.repeat_interleave(substeps, 2), mask[:, :, -1:]], 2)  # [B, N, J']
     rows = torch.arange(b, device=states.device)

@@ -328,27 +328,37 @@ def test_iteration_counter_and_annealing() -> None:
     assert int(restored.iteration) == 2000
 
 
-def test_kl_floor_and_log_likelihood_clip() -> None:
-    """Inputs where both bounds bind: q = p (zero latent heads: KL 0, floored at 0.07) and a decoder that
-    predicts the true constant velocity with tiny variance (per-step log-likelihood ~7.4 > 6, clipped)."""
-    dt, h, t = 0.5, 4, 6
+def constant_velocity_scene(
+    start: torch.Tensor, velocity: torch.Tensor, agent_type: list[int], h: int = 4, t: int = 6
+) -> SceneBatch:
+    """One fully observed scene of agents moving from `start` [n, 2] at constant `velocity` [n, 2] (m/s),
+    headed along their velocity, dt 0.5 s."""
+    dt, n = 0.5, start.shape[0]
     steps = torch.arange(h + t, dtype=torch.float32)[:, None] * dt
-    velocity = torch.tensor([1.0, 0.5])
-    start = torch.tensor([[0.0, 0.0], [2.0, 1.0], [-1.0, 3.0]])
-    pos = start[:, None] + velocity * steps  # [3, H + T, 2]
-    ones = torch.ones(1, 3, dtype=torch.bool)
-    batch = SceneBatch(
+    pos = start[:, None] + velocity[:, None] * steps  # [n, H + T, 2]
+    heading = torch.atan2(velocity[:, 1], velocity[:, 0])[:, None].expand(-1, h)
+    ones = torch.ones(1, n, dtype=torch.bool)
+    return SceneBatch(
         hist=pos[None, :, :h],
-        hist_mask=torch.ones(1, 3, h, dtype=torch.bool),
+        hist_mask=torch.ones(1, n, h, dtype=torch.bool),
         fut=pos[None, :, h:],
-        fut_mask=torch.ones(1, 3, t, dtype=torch.bool),
+        fut_mask=torch.ones(1, n, t, dtype=torch.bool),
         agent_mask=ones,
         pred_mask=ones,
-        heading=torch.zeros(1, 3, h),
-        agent_type=torch.full((1, 3), PEDESTRIAN),
+        heading=heading[None].clone(),
+        agent_type=torch.tensor([agent_type]),
         origin=torch.zeros(1, 2),
         dt=dt,
     )
+
+
+def test_kl_floor_and_log_likelihood_clip() -> None:
+    """Inputs where both bounds bind: q = p (zero latent heads: KL 0, floored at 0.07) and a decoder that
+    predicts the true constant velocity with tiny variance (per-step log-likelihood ~7.4 > 6, clipped)."""
+    t = 6
+    velocity = torch.tensor([1.0, 0.5])
+    start = torch.tensor([[0.0, 0.0], [2.0, 1.0], [-1.0, 3.0]])
+    batch = constant_velocity_scene(start, velocity.expand(3, -1), [PEDESTRIAN] * 3, t=t)
     torch.manual_seed(0)
     model = Trajectron(fut_len=t, node_types=["PEDESTRIAN"]).eval()
     sub = model.models["PEDESTRIAN"]
@@ -509,25 +519,9 @@ def test_future_encoder_gives_the_posterior_the_final_h_and_c_of_both_directions
 def two_vehicles_and_a_pedestrian() -> SceneBatch:
     """Agents 0 and 1: vehicles at different constant velocities and headings; agent 2: a pedestrian.
     Every agent is within every attention radius of every other."""
-    h, t, dt = 4, 6, 0.5
-    steps = torch.arange(h + t, dtype=torch.float32)[:, None] * dt
     vel = torch.tensor([[6.0, 0.0], [3.0, 4.0], [0.0, 1.0]])  # m/s
     start = torch.tensor([[0.0, 0.0], [0.0, 5.0], [2.0, -3.0]])
-    pos = start[:, None] + vel[:, None] * steps  # [3, H + T, 2]
-    heading = torch.atan2(vel[:, 1], vel[:, 0])[:, None].expand(-1, h)
-    ones = torch.ones(1, 3, dtype=torch.bool)
-    return SceneBatch(
-        hist=pos[None, :, :h],
-        hist_mask=torch.ones(1, 3, h, dtype=torch.bool),
-        fut=pos[None, :, h:],
-        fut_mask=torch.ones(1, 3, t, dtype=torch.bool),
-        agent_mask=ones,
-        pred_mask=ones,
-        heading=heading[None].clone(),
-        agent_type=torch.tensor([[0, 0, PEDESTRIAN]]),
-        origin=torch.zeros(1, 2),
-        dt=dt,
-    )
+    return constant_velocity_scene(start, vel, [0, 0, PEDESTRIAN])
 
 
 def test_neighbour_states_are_relative_to_the_node_on_shared_dimensions() -> None:
