@@ -58,7 +58,8 @@ def best_checkpoint(job: Path) -> Path:
         raise FileNotFoundError(f"{job}: no checkpoints/last.ckpt (was the job run with callbacks=none?)")
     state = torch.load(last, map_location="cpu", weights_only=False)
     for key, value in state.get("callbacks", {}).items():
-        best = value.get("best_model_path") if key.startswith("ModelCheckpoint") else None
+        monitored = key.startswith("ModelCheckpoint") and value.get("monitor")  # not last.ckpt's own
+        best = value.get("best_model_path") if monitored else None
         if best and Path(best).is_file():
             return Path(best)
         if best and (job / "checkpoints" / Path(best).name).is_file():  # the multirun dir was moved

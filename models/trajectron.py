@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from advdo.dynamics import wrap_angle
 from data.batch import PEDESTRIAN, VEHICLE, SceneBatch
 from models.base import FixedMapCodes, Prediction, Predictor, encode_map, observed_velocity
 
@@ -76,10 +77,6 @@ POSITION_VARIANCE_FLOOR = 1e-4  # m^2, added to predicted position covariances (
 def sigmoid_anneal(step: int, start: float, finish: float, center: float, width: float) -> float:
     """The original's annealing schedule: start -> finish along a sigmoid centred at `center`."""
     return start + (finish - start) / (1.0 + math.exp(-(step - center) / width))
-
-
-def wrap_angle(angle: Tensor) -> Tensor:
-    return torch.atan2(torch.sin(angle), torch.cos(angle))
 
 
 # ----------------------------------------------------------------------------------------------------

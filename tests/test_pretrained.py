@@ -1,11 +1,14 @@
 """The released predictors in pretrained/: each loads with `load_predictor`, is small, says how it was made,
-and (real data) predicts nuScenes val better than constant velocity, as a trained model must."""
+and (real data) predicts its data better than constant velocity, as a trained model must: nuScenes val for
+the nuScenes releases, the held-out test scene of its fold for the ETH/UCY ones."""
 
 from pathlib import Path
 
 import pytest
 import torch
 
+from data.datamodule import load_split
+from data.eth_ucy import EthUcySource
 from models.constant_velocity import ConstantVelocity
 from trainers.metrics import TrajectoryMetrics
 from trainers.module import load_predictor
@@ -17,13 +20,18 @@ RELEASES = {
     "trajectron_nuscenes_map": "models.trajectron.Trajectron",
     "lstm_nuscenes": "models.lstm.LSTMPredictor",
 }
+# ETH/UCY releases: name -> (model class, the fold whose test scene they never saw in training)
+ETH_RELEASES = {
+    "trajectron_eth_eth": ("models.trajectron.Trajectron", "eth"),
+}
+ALL_RELEASES = RELEASES | {name: target for name, (target, _) in ETH_RELEASES.items()}
 
 
 def test_every_release_is_there_small_and_documented():
     files = {p.stem for p in PRETRAINED.glob("*.ckpt")}
-    assert set(RELEASES) <= files, set(RELEASES) - files
+    assert set(ALL_RELEASES) <= files, set(ALL_RELEASES) - files
     readme = (PRETRAINED / "README.md").read_text()
-    for name, target in RELEASES.items():
+    for name, target in ALL_RELEASES.items():
         path = PRETRAINED / f"{name}.ckpt"
         assert path.stat().st_size < 8e6
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
@@ -65,4 +73,25 @@ def test_release_beats_constant_velocity_on_real_val(name, nuscenes_val):
         with torch.no_grad():
             metric.update(model(batch, num_samples=5).samples, batch)
         scores[label] = float(metric.compute()["minADE_5"])
+    assert scores["model"] < 0.8 * scores["cv"], scores
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("name", sorted(ETH_RELEASES))
+def test_eth_release_beats_constant_velocity_on_its_test_scene(name, data_root, cache_dir):
+    """Best-of-20 on 64 records spread over the fold's test split (the scene left out of training)."""
+    _, fold = ETH_RELEASES[name]
+    test = load_split(EthUcySource(data_root, fold=fold), "test", cache_dir)
+    predictor, _ = load_predictor(PRETRAINED / f"{name}.ckpt")
+    predictor.eval()
+    picks = torch.linspace(0, len(test) - 1, 64).long().tolist()
+    scores = {}
+    for label, model in (("model", predictor), ("cv", ConstantVelocity(12, 20))):
+        metric = TrajectoryMetrics(20)
+        torch.manual_seed(0)
+        with torch.no_grad():
+            for start in range(0, len(picks), 16):  # 16 scenes per batch: univ's crowds are large
+                batch = test.collate(picks[start : start + 16])
+                metric.update(model(batch, num_samples=20).samples, batch)
+        scores[label] = float(metric.compute()["minADE_20"])
     assert scores["model"] < 0.8 * scores["cv"], scores

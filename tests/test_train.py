@@ -5,6 +5,7 @@ import json
 import pytest
 import torch
 
+from benchmarks.table_c import best_checkpoint
 from tests.helpers import CONF, compose_config
 from train import train
 
@@ -95,6 +96,18 @@ def test_resume_from_last_checkpoint_continues_training(tmp_path):
     assert objs["trainer"].global_step == 2 * steps_after_first
     state = torch.load(last, weights_only=False)
     assert state["epoch"] == 0
+
+
+def test_last_checkpoint_is_written_every_epoch_not_only_when_val_improves(tmp_path):
+    """With lr = 0 the val metric never improves after epoch 0; resuming must still start at epoch 3."""
+    common = ["data.num_train=16", "data.num_val=8", "data.batch_size=16", "logger=none", "regime=benign"]
+    common += ["robustness.attacks=[]", "optim.lr=0.0", "test=false", "trainer.max_epochs=3"]
+    _, objs = train(compose_config("train", common, output_dir=tmp_path))
+    checkpoints = tmp_path / "checkpoints"
+    assert objs["trainer"].checkpoint_callback.best_model_path == str(checkpoints / "epoch_000.ckpt")
+    state = torch.load(checkpoints / "last.ckpt", weights_only=False)
+    assert (state["epoch"], state["global_step"]) == (2, objs["trainer"].global_step)
+    assert best_checkpoint(tmp_path) == checkpoints / "epoch_000.ckpt"  # Table C still finds the best
 
 
 @pytest.mark.slow
