@@ -23,6 +23,8 @@ RELEASES = {
 # ETH/UCY releases: name -> (model class, the fold whose test scene they never saw in training)
 ETH_RELEASES = {
     "trajectron_eth_eth": ("models.trajectron.Trajectron", "eth"),
+    "trajectron_eth_zara1": ("models.trajectron.Trajectron", "zara1"),
+    "agentformer_small_eth_univ": ("models.agentformer.AgentFormer", "univ"),
 }
 ALL_RELEASES = RELEASES | {name: target for name, (target, _) in ETH_RELEASES.items()}
 
@@ -77,7 +79,13 @@ def test_release_beats_constant_velocity_on_real_val(name, nuscenes_val):
 
 
 @pytest.mark.real_data
-@pytest.mark.parametrize("name", sorted(ETH_RELEASES))
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(name, marks=[pytest.mark.slow] if "agentformer" in name else [])  # ~20 s: crowds
+        for name in sorted(ETH_RELEASES)
+    ],
+)
 def test_eth_release_beats_constant_velocity_on_its_test_scene(name, data_root, cache_dir):
     """Best-of-20 on 64 records spread over the fold's test split (the scene left out of training)."""
     _, fold = ETH_RELEASES[name]
@@ -90,8 +98,8 @@ def test_eth_release_beats_constant_velocity_on_its_test_scene(name, data_root, 
         metric = TrajectoryMetrics(20)
         torch.manual_seed(0)
         with torch.no_grad():
-            for start in range(0, len(picks), 16):  # 16 scenes per batch: univ's crowds are large
-                batch = test.collate(picks[start : start + 16])
+            for start in range(0, len(picks), 4):  # 4 scenes per batch: univ's crowds (57) x 20 samples
+                batch = test.collate(picks[start : start + 4])
                 metric.update(model(batch, num_samples=20).samples, batch)
         scores[label] = float(metric.compute()["minADE_20"])
     assert scores["model"] < 0.8 * scores["cv"], scores
