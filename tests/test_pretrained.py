@@ -25,6 +25,7 @@ ETH_RELEASES = {
     "trajectron_eth_eth": ("models.trajectron.Trajectron", "eth"),
     "trajectron_eth_zara1": ("models.trajectron.Trajectron", "zara1"),
     "agentformer_small_eth_univ": ("models.agentformer.AgentFormer", "univ"),
+    "agentformer_small_eth_zara1": ("models.agentformer.AgentFormer", "zara1"),
 }
 ALL_RELEASES = RELEASES | {name: target for name, (target, _) in ETH_RELEASES.items()}
 
@@ -82,7 +83,8 @@ def test_release_beats_constant_velocity_on_real_val(name, nuscenes_val):
 @pytest.mark.parametrize(
     "name",
     [
-        pytest.param(name, marks=[pytest.mark.slow] if "agentformer" in name else [])  # ~20 s: crowds
+        # AgentFormer on univ's crowds (up to 57 pedestrians) takes ~15 s
+        pytest.param(name, marks=[pytest.mark.slow] if name == "agentformer_small_eth_univ" else [])
         for name in sorted(ETH_RELEASES)
     ],
 )
