@@ -63,19 +63,26 @@ def test_release_of_a_dlow_checkpoint_needs_no_stage1_file(tmp_path):
         release(ckpt, tmp_path / "out.ckpt", "python train.py", {})
 
 
+def release_vs_constant_velocity(name: str, batches: list, k: int) -> dict[str, float]:
+    """minADE_k of the release and of constant velocity over the same batches (seeded alike)."""
+    predictor, _ = load_predictor(PRETRAINED / f"{name}.ckpt")
+    predictor.eval()
+    scores = {}
+    for label, model in (("model", predictor), ("cv", ConstantVelocity(12, k))):
+        metric = TrajectoryMetrics(k)
+        torch.manual_seed(0)
+        with torch.no_grad():
+            for batch in batches:
+                metric.update(model(batch, num_samples=k).samples, batch)
+        scores[label] = float(metric.compute()[f"minADE_{k}"])
+    return scores
+
+
 @pytest.mark.real_data
 @pytest.mark.parametrize("name", sorted(RELEASES))
 def test_release_beats_constant_velocity_on_real_val(name, nuscenes_val):
-    predictor, _ = load_predictor(PRETRAINED / f"{name}.ckpt")
-    predictor.eval()
     batch = nuscenes_val.collate(list(range(0, 3790, 60)))  # 64 scenes spread over the split
-    scores = {}
-    for label, model in (("model", predictor), ("cv", ConstantVelocity(12, 5))):
-        metric = TrajectoryMetrics(5)
-        torch.manual_seed(0)
-        with torch.no_grad():
-            metric.update(model(batch, num_samples=5).samples, batch)
-        scores[label] = float(metric.compute()["minADE_5"])
+    scores = release_vs_constant_velocity(name, [batch], k=5)
     assert scores["model"] < 0.8 * scores["cv"], scores
 
 
@@ -92,16 +99,8 @@ def test_eth_release_beats_constant_velocity_on_its_test_scene(name, data_root, 
     """Best-of-20 on 64 records spread over the fold's test split (the scene left out of training)."""
     _, fold = ETH_RELEASES[name]
     test = load_split(EthUcySource(data_root, fold=fold), "test", cache_dir)
-    predictor, _ = load_predictor(PRETRAINED / f"{name}.ckpt")
-    predictor.eval()
     picks = torch.linspace(0, len(test) - 1, 64).long().tolist()
-    scores = {}
-    for label, model in (("model", predictor), ("cv", ConstantVelocity(12, 20))):
-        metric = TrajectoryMetrics(20)
-        torch.manual_seed(0)
-        with torch.no_grad():
-            for start in range(0, len(picks), 4):  # 4 scenes per batch: univ's crowds (57) x 20 samples
-                batch = test.collate(picks[start : start + 4])
-                metric.update(model(batch, num_samples=20).samples, batch)
-        scores[label] = float(metric.compute()["minADE_20"])
+    # 4 scenes per batch: univ's crowds (57 pedestrians) x 20 samples
+    batches = [test.collate(picks[start : start + 4]) for start in range(0, len(picks), 4)]
+    scores = release_vs_constant_velocity(name, batches, k=20)
     assert scores["model"] < 0.8 * scores["cv"], scores
