@@ -49,6 +49,7 @@ from torch import Tensor, nn
 
 from advdo.bounds import PhysicalBounds
 from advdo.dynamics import rollout, rollout_backward
+from advdo.fit_cache import FitCache
 from advdo.losses import KINDS, TARGETS, check_dyn_terms, l_bh, l_col, l_dyn, l_obj
 from advdo.reconstruct import with_rollout_change
 from advdo.scenes import (
@@ -98,6 +99,7 @@ class AdvDO:
         random_start: Sequence[float] | None = None,
         eot: int = 1,
         fixed_latents: bool = False,
+        fit_cache: FitCache | None = None,
     ) -> None:
         check_choice("mode", mode, MODES)
         check_choice("iterate", iterate, ITERATES)
@@ -131,6 +133,7 @@ class AdvDO:
         self.iterate, self.seed = iterate, seed
         self.random_start = None if random_start is None else tuple(float(r) for r in random_start)
         self.eot, self.fixed_latents = eot, fixed_latents
+        self.fit_cache = fit_cache  # stage-1 fits across epochs (adversarial training; advdo.fit_cache)
 
     @property
     def backward(self) -> bool:
@@ -170,7 +173,14 @@ class AdvDO:
     def __call__(self, predictor: nn.Module, batch: SceneBatch) -> AttackResult:
         with attack_mode(predictor, self.seed):
             scenes = AttackScenes(
-                batch, self.agent, self.min_speed, self.seed, self.num_frames, self.bounds, self.factor
+                batch,
+                self.agent,
+                self.min_speed,
+                self.seed,
+                self.num_frames,
+                self.bounds,
+                self.factor,
+                self.fit_cache,
             )
             return run_on_attacked(predictor, scenes, self._run)
 

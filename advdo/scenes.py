@@ -32,6 +32,7 @@ from lightning.pytorch.utilities.seed import isolate_rng
 from torch import Tensor, nn
 
 from advdo.bounds import PhysicalBounds
+from advdo.fit_cache import FitCache
 from advdo.losses import target_mask
 from advdo.reconstruct import FIT_TOL, reconstruct, require_grad_mode
 from data.batch import SceneBatch
@@ -174,13 +175,15 @@ _last_fit: tuple | None = None  # (weak reference to the batch, its key, the fit
 
 
 def candidate_fits(
-    batch: SceneBatch, min_speed: float, bounds: PhysicalBounds, factor: int
+    batch: SceneBatch, min_speed: float, bounds: PhysicalBounds, factor: int, cache: FitCache | None = None
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """(eligible [B, N], fit_index [B, N] (-1: not a candidate), dense states [M, J, 4], controls
     [M, J-1, 2], fit errors [M]) of the candidate adversaries: the stage-1 fit of every eligible agent.
 
     The last batch's fits are kept: the attacks of one robustness evaluation run on the same batch
     object one after the other, so all but the first reuse them (the bounded fit is deterministic).
+    With a `cache` (adversarial training), fits of records seen in an earlier epoch are served from it
+    and only the others are fitted (`advdo.fit_cache`).
     """
     global _last_fit
     key = (min_speed, bounds, factor, batch.hist.data_ptr())
@@ -191,22 +194,50 @@ def candidate_fits(
     fit_index = torch.full_like(batch.agent_type, -1)
     fit_index[cand] = torch.arange(len(cand[0]), device=batch.device)
     j = (batch.hist_len - 1) * factor + 1
-    if len(cand[0]):
-        recon = reconstruct(
-            batch.hist[cand],
-            batch.hist_mask[cand],
-            batch.dt,
-            factor,
-            bounds=bounds,
-            heading=batch.heading[cand],
-        )
-        states, controls, fit = recon.states, recon.controls, recon.fit_error
+    if len(cand[0]) and cache is not None:
+        states, controls, fit = cached_fits(batch, cand, bounds, factor, cache)
+    elif len(cand[0]):
+        states, controls, fit = fit_agents(batch, cand, bounds, factor)
     else:
         states = batch.hist.new_zeros(0, j, 4)
         controls, fit = batch.hist.new_zeros(0, j - 1, 2), batch.hist.new_zeros(0)
     out = (eligible, fit_index, states, controls, fit)
     _last_fit = (weakref.ref(batch), key, out)
     return out
+
+
+def fit_agents(
+    batch: SceneBatch, agents: tuple[Tensor, Tensor], bounds: PhysicalBounds, factor: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    """(dense states, controls, fit errors) of the stage-1 fits of `agents` (scene, agent indices)."""
+    recon = reconstruct(
+        batch.hist[agents],
+        batch.hist_mask[agents],
+        batch.dt,
+        factor,
+        bounds=bounds,
+        heading=batch.heading[agents],
+    )
+    return recon.states, recon.controls, recon.fit_error
+
+
+def cached_fits(
+    batch: SceneBatch, cand: tuple[Tensor, Tensor], bounds: PhysicalBounds, factor: int, cache: FitCache
+) -> tuple[Tensor, Tensor, Tensor]:
+    """`fit_agents` of the candidates, served from `cache` where it holds their history's fit."""
+    keys = cache.query_keys(batch.scene_name, batch.frame, batch.agent_id[cand], cand[0])
+    hist, heading = batch.hist[cand].detach(), batch.heading[cand][:, -1].detach()
+    hit, states, controls, fit = cache.lookup(keys, hist, heading)
+    miss = (~hit).nonzero().flatten()
+    if not len(miss):
+        return states, controls, fit
+    new = fit_agents(batch, (cand[0][miss], cand[1][miss]), bounds, factor)
+    cache.insert(keys[miss.cpu()], hist[miss], heading[miss], *new)
+    if states is None:
+        return new
+    states, controls, fit = states.clone(), controls.clone(), fit.clone()
+    states[miss], controls[miss], fit[miss] = new
+    return states, controls, fit
 
 
 class AttackScenes:
@@ -221,6 +252,7 @@ class AttackScenes:
         num_frames: int,
         bounds: PhysicalBounds,
         factor: int = 5,
+        fit_cache: FitCache | None = None,
     ) -> None:
         if num_frames < 1:
             raise ValueError(f"attack.num_frames must be >= 1, got {num_frames}")
@@ -230,7 +262,9 @@ class AttackScenes:
                 f"attack.num_frames={num_frames} needs a history of >= {num_frames + 1} steps, "
                 f"the batch has {batch.hist_len}"
             )
-        eligible, fit_index, states, controls, fit = candidate_fits(batch, min_speed, bounds, factor)
+        eligible, fit_index, states, controls, fit = candidate_fits(
+            batch, min_speed, bounds, factor, fit_cache
+        )
         feasible = torch.zeros_like(eligible)
         feasible[eligible.nonzero(as_tuple=True)] = fit <= FIT_TOL
         have_fits, j = len(fit) > 0, states.shape[1]

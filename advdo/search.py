@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from advdo.bounds import DatasetBounds, PhysicalBounds, physical_violated
 from advdo.dynamics import wrap_angle
+from advdo.fit_cache import FitCache
 from advdo.losses import KINDS, TARGETS, l_obj
 from advdo.scenes import (
     AGENT_CHOICES,
@@ -84,6 +85,7 @@ class Search:
         iterate: str = "best",
         fixed_current: bool = False,
         seed: int = 0,
+        fit_cache: FitCache | None = None,
     ) -> None:
         check_choice("bounds", bounds, ("stats", "physical"))
         check_choice("iterate", iterate, ITERATES)
@@ -111,6 +113,7 @@ class Search:
         self.target, self.kind, self.agent, self.min_speed = target, kind, agent, min_speed
         self.num_samples, self.iterate, self.seed = num_samples, iterate, seed
         self.fixed_current = fixed_current
+        self.fit_cache = fit_cache  # stage-1 fits across epochs (adversarial training; advdo.fit_cache)
 
     def follow(self, orig: Tensor, hist: Tensor, heading: Tensor) -> Tensor:
         """The perturbed history's heading; with `fixed_current` the current one stays annotated."""
@@ -132,7 +135,9 @@ class Search:
 
     def __call__(self, predictor: nn.Module, batch: SceneBatch) -> AttackResult:
         with attack_mode(predictor, self.seed):
-            scenes = AttackScenes(batch, self.agent, self.min_speed, self.seed, 1, self.physical)
+            scenes = AttackScenes(
+                batch, self.agent, self.min_speed, self.seed, 1, self.physical, fit_cache=self.fit_cache
+            )
             return run_on_attacked(predictor, scenes, self._run)
 
     def _constrain(self, scenes: AttackScenes, delta: Tensor, dt: float) -> Tensor:

@@ -2,6 +2,10 @@
 
 python -m benchmarks.robust_training [--model lstm|agentformer_small] [--steps 10] [--num-train 256]
                                     [--repeats 5]
+python -m benchmarks.robust_training --data nuscenes --model agentformer_small|trajectron --batch 32
+
+`--data nuscenes` times the first --num-train records of train:fit (the robust fine-tuning split; needs
+ADVDO_DATA_ROOT); Trajectron++ gets its nuScenes recipe's vehicle node type.
 
 Each regime (benign, adversarial with K = --steps PGD steps of AdvDO Opt-init, augment) builds its module
 from the same Hydra config as `train.py` (same seed, so the same initial weights) and times epochs of
@@ -21,8 +25,13 @@ own (no reconstruction, dynamics or losses) would reach, so `floor_meets_target`
 alone rules the target out (its K-sample forward + input backward costs more than 2/3 of a training step).
 
 The regime options beyond the paper are timed as variants of the adversarial regime (`VARIANTS`: hybrid
-schedule, consistency, adversarial + augmentation, deterministic attack path): `<variant>_epoch_s` and
-`<variant>_over_benign`.
+schedule, consistency, adversarial + augmentation, deterministic attack path, and the fast training
+attack of `experiment=rob_ours_fast`: a random start and one sign step of 10x the step size):
+`<variant>_epoch_s` and `<variant>_over_benign`; `fast_over_benign` is the fast recipe's epoch over the
+benign one, beside `adversarial_over_benign` (PGD with --steps steps). Every pass after the first serves
+the stage-1 fits from the regime's fit cache (`advdo.fit_cache`), as every training epoch after the
+first does; `adversarial_first_pass_over_benign` is the first pass (all fits made), the cost of a
+one-epoch fine-tuning.
 
 Augmentation, on the fly vs precomputed per epoch: `augment_on_the_fly_s` is the augmenter alone over
 the epoch's batches (as the regime runs it), `augment_precompute_s` the augmenter over the same scenes
@@ -62,12 +71,22 @@ VARIANTS = {
     "consistency": ["regime.consistency_weight=1.0"],
     "adversarial_augment": ["experiment=rob_ours_aug"],
     "deterministic": ["regime.deterministic_attack=true"],
+    "fast": ["experiment=rob_ours_fast", "regime.attack_steps=1"],
 }
 
 
-def epoch_seconds(cfg, batches: list, regime: str, steps: int, repeats: int, extra: list[str] = ()) -> float:
+def epoch_seconds(
+    cfg,
+    batches: list,
+    regime: str,
+    steps: int,
+    repeats: int,
+    extra: list[str] = (),
+    first: dict | None = None,
+) -> float:
     """Median over `repeats` passes of one training epoch (training_step + backward + optimizer step)
-    over `batches`: a benign LSTM epoch lasts a tenth of a second, so one pass is mostly noise."""
+    over `batches`: a benign LSTM epoch lasts a tenth of a second, so one pass is mostly noise. `first`
+    (a dict) receives the first pass's seconds under "seconds"."""
     extra = [*([f"regime.attack_steps={steps}"] if regime == "adversarial" else []), *extra]
     rcfg = config([*cfg, f"regime={regime}", *extra])
     L.seed_everything(0)
@@ -87,6 +106,8 @@ def epoch_seconds(cfg, batches: list, regime: str, steps: int, repeats: int, ext
         for i, batch in enumerate(batches):
             step(i, batch)
         passes.append(time.perf_counter() - start)
+    if first is not None:
+        first["seconds"] = passes[0]
     return statistics.median(passes)
 
 
@@ -133,17 +154,27 @@ def breakdown(cfg, batch, steps: int) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default="lstm")
+    parser.add_argument("--data", default="synthetic", choices=("synthetic", "nuscenes"))
     parser.add_argument("--steps", type=int, default=10, help="K, PGD steps of the training attack")
     parser.add_argument("--num-train", type=int, default=256, help="generator scenes in the epoch")
     parser.add_argument("--batch", type=int, default=32)
     parser.add_argument("--precompute-chunk", type=int, default=512)
     parser.add_argument("--repeats", type=int, default=5, help="epoch passes per regime (median)")
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    parser.add_argument(
+        "--variants", nargs="*", default=list(VARIANTS), choices=list(VARIANTS), help="variants to time"
+    )
+    parser.add_argument("--no-augment", action="store_true", help="skip the augmentation regime and timings")
     args = parser.parse_args()
 
+    if args.data == "nuscenes":
+        data = ["data=nuscenes", "data.train_split=train:fit", "data.test_split=val"]
+        data += ["model.node_types=[VEHICLE]"] if args.model == "trajectron" else []
+    else:
+        data = [f"data.num_train={args.num_train}"]
     base = [
         f"model={args.model}",
-        f"data.num_train={args.num_train}",
+        *data,
         f"data.batch_size={args.batch}",
         "regime.val_attacks=[]",
         "regime.selection=clean",  # no validation attacks here (only training steps are timed)
@@ -151,27 +182,43 @@ def main() -> None:
     cfg = config(base)
     dm = datamodule_from_config(cfg.data, cfg.paths.cache_dir)
     ds = dm.dataset("train")
-    batches = list(DataLoader(ds, batch_size=args.batch, shuffle=False, collate_fn=ds.collate))
-    regimes = ("benign", "adversarial", "augment")
-    seconds = {regime: epoch_seconds(base, batches, regime, args.steps, args.repeats) for regime in regimes}
+    records = list(range(min(args.num_train, len(ds))))
+    batches = [ds.collate(records[i : i + args.batch]) for i in range(0, len(records), args.batch)]
+    regimes = ("benign", "adversarial") if args.no_augment else ("benign", "adversarial", "augment")
+    first_pass: dict = {}
+    seconds = {
+        regime: epoch_seconds(
+            base,
+            batches,
+            regime,
+            args.steps,
+            args.repeats,
+            first=first_pass if regime == "adversarial" else None,
+        )
+        for regime in regimes
+    }
     variants = {
         name: epoch_seconds(base, batches, "adversarial", args.steps, args.repeats, overrides)
         for name, overrides in VARIANTS.items()
+        if name in args.variants
     }
 
-    regime = build_regime(config([*base, "regime=augment"]), None)
+    augment: dict[str, float] = {}
+    if not args.no_augment:
+        regime = build_regime(config([*base, "regime=augment"]), None)
 
-    def augment_all(chunks: list) -> float:
-        start = time.perf_counter()
-        for i, batch in enumerate(chunks):
-            g = torch.Generator().manual_seed(derive_seed(0, AUGMENT, i))
-            regime.augmenter(batch, regime.aug_prob, g)
-        return time.perf_counter() - start
+        def augment_all(chunks: list) -> float:
+            start = time.perf_counter()
+            for i, batch in enumerate(chunks):
+                g = torch.Generator().manual_seed(derive_seed(0, AUGMENT, i))
+                regime.augmenter(batch, regime.aug_prob, g)
+            return time.perf_counter() - start
 
-    on_the_fly = augment_all(batches)
-    precompute = augment_all(
-        list(DataLoader(ds, batch_size=args.precompute_chunk, shuffle=False, collate_fn=ds.collate))
-    )
+        chunks = DataLoader(ds, batch_size=args.precompute_chunk, shuffle=False, collate_fn=ds.collate)
+        augment = {
+            "augment_on_the_fly_s": augment_all(batches),
+            "augment_precompute_s": augment_all(list(chunks)),
+        }
 
     costs = breakdown(cfg, batches[0], args.steps)
     k = args.steps
@@ -181,6 +228,7 @@ def main() -> None:
     result = {
         "benchmark": "robust_training_epoch",
         "model": args.model,
+        "data": args.data,
         "parameters": sum(p.numel() for p in build_module(cfg, None).predictor.parameters()),
         "scenes": len(ds),
         "batch_scenes": args.batch,
@@ -192,11 +240,10 @@ def main() -> None:
         "torch_threads": torch.get_num_threads(),
         "benign_epoch_s": seconds["benign"],
         "adversarial_epoch_s": seconds["adversarial"],
-        "augment_epoch_s": seconds["augment"],
         "adversarial_over_benign": ratio,
+        "adversarial_first_pass_over_benign": first_pass["seconds"] / seconds["benign"],
         "target_adversarial_over_benign": target,
         "meets_target": ratio <= target,
-        "augment_over_benign": seconds["augment"] / seconds["benign"],
         **{f"{name}_epoch_s": s for name, s in variants.items()},
         **{f"{name}_over_benign": s / seconds["benign"] for name, s in variants.items()},
         **{f"{name}_overrides": " ".join(VARIANTS[name]) for name in variants},
@@ -205,9 +252,7 @@ def main() -> None:
         "predictor_floor_over_train_step": floor,
         "floor_adversarial_over_benign": 1 + k * floor,
         "floor_meets_target": 1 + k * floor <= target,
-        "augment_on_the_fly_s": on_the_fly,
-        "augment_precompute_s": precompute,
-        "precompute_chunk_scenes": args.precompute_chunk,
+        **augment,
     }
     emit_json(result, args.out)
 

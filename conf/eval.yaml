@@ -29,6 +29,9 @@ eval:
   figures: 3
   figure_scenes: 4
   progress: true
+  # records.json: one row per attacked scene (scene, frame, agents, metric sums) for intervals by a
+  # bootstrap over scenes (trainers.bootstrap; benchmarks.robust_grid)
+  records: false
   # violation rate: bounded dense fit (advdo.realism.violation_rate) under the hard bounds
   realism:
     tol: 0.1

@@ -13,6 +13,9 @@ defaults:
   - callbacks: default
   - logger: tensorboard
   - paths: default
+  # a released predictor to fine-tune (model + data + optimiser + init_ckpt), composed with a Table C
+  # experiment row: victim=trajectron_nuscenes_map experiment=rob_ours (conf/victim/)
+  - victim: null
   - experiment: null
   - hparams_search: null
   - debug: null
@@ -21,6 +24,8 @@ task_name: train
 tags: []
 # row name of this run in tables (benchmarks/table_c.py); the experiments set it
 label: null
+# name of the conf/victim option this run fine-tunes (the victims set it)
+victim: null
 seed: 0
 # fit on the train split (false: only test, e.g. a parameter-free model or a given ckpt_path)
 train: true

@@ -142,15 +142,26 @@ class RasterMap:
         return picked[valid]
 
     def index(self, idx: Tensor | slice | list[int]) -> RasterMap:
+        """Select scenes; a float image already converted (`float_image`) is selected too, not converted
+        again (an attack on the attacked rows of a batch indexes its raster, a 100-300 MB float tensor
+        for 32 nuScenes scenes)."""
         rotation = None if self.rotation is None else self.rotation[idx]
-        return dataclasses.replace(
+        out = dataclasses.replace(
             self, image=self.image[idx], corner=self.corner[idx], size=self.size[idx], rotation=rotation
         )
+        cached = self.__dict__.get("_float_image")
+        if cached is not None:
+            object.__setattr__(out, "_float_image", cached[idx])
+        return out
 
     def rotated(self, angle: Tensor) -> RasterMap:
         """The same raster seen from a scene frame rotated by `angle` [B] more (radians)."""
         rotation = angle if self.rotation is None else self.rotation + angle
-        return dataclasses.replace(self, rotation=rotation)
+        out = dataclasses.replace(self, rotation=rotation)
+        cached = self.__dict__.get("_float_image")
+        if cached is not None:  # the same image: keep its conversion
+            object.__setattr__(out, "_float_image", cached)
+        return out
 
 
 def rotate_points(points: Tensor, angle: Tensor) -> Tensor:

@@ -88,7 +88,28 @@ def subset(dataset: SceneDataset, max_records: int | None, seed: int = 0) -> Sce
     """A seeded random subset of records (all of them when max_records is None or larger)."""
     if max_records is None or max_records >= len(dataset):
         return dataset
-    keep = np.sort(np.random.default_rng(seed).choice(len(dataset), size=max_records, replace=False))
+    return take(
+        dataset, np.sort(np.random.default_rng(seed).choice(len(dataset), max_records, replace=False))
+    )
+
+
+def strided(dataset: SceneDataset, stride: int) -> SceneDataset:
+    """Every `stride`-th record of each scene (its 1st, (stride + 1)-th, ... record in file order): a
+    scene's records are consecutive frames, so this thins every scene and drops none (nuScenes val,
+    stride 4: 1,030 of 3,790 records, 2,319 of 8,560 scored agents, all 185 scenes; a global stride
+    would drop 4 short scenes)."""
+    if stride == 1:
+        return dataset
+    _, scene = np.unique(np.asarray(dataset.arrays.scene_name), return_inverse=True)
+    order = np.argsort(scene, kind="stable")
+    first = np.r_[0, np.flatnonzero(np.diff(scene[order])) + 1]  # start of each scene in `order`
+    rank = np.empty(len(scene), dtype=np.int64)
+    rank[order] = np.arange(len(scene)) - np.repeat(first, np.diff(np.r_[first, len(scene)]))
+    return take(dataset, np.flatnonzero(rank % stride == 0))
+
+
+def take(dataset: SceneDataset, keep: np.ndarray) -> SceneDataset:
+    """The records at indices `keep`, in that order."""
     a = dataset.arrays
     fields = {
         name: (value[keep] if isinstance(value, np.ndarray) else value)
@@ -114,6 +135,7 @@ class TrajectoryDataModule(L.LightningDataModule):
         cache_dir: str | Path | None = None,
         max_train_records: int | None = None,
         seed: int = 0,
+        test_stride: int = 1,
     ) -> None:
         super().__init__()
         if batch_size < 1:
@@ -126,22 +148,35 @@ class TrajectoryDataModule(L.LightningDataModule):
         self.cache_dir = cache_dir
         self.max_train_records = max_train_records
         self.seed = seed
+        if not isinstance(test_stride, int) or test_stride < 1:
+            raise DataError(f"data.test_stride must be an integer >= 1, got {test_stride!r}")
+        self.test_stride = test_stride
         self.datasets: dict[str, SceneDataset] = {}
+        self.parsed: dict[str, SceneDataset] = {}
 
     def dataset(self, split: str) -> SceneDataset:
+        """The split's records: train subset by `max_train_records`, test thinned by `test_stride`."""
         if split not in self.datasets:
-            same = [
-                s for s in self.datasets if s != "train" and self.source.files(s) == self.source.files(split)
-            ]
-            if split != "train" and same and self.source.files(split):
-                self.datasets[split] = self.datasets[same[0]]  # e.g. data.test_split=val: parse once
-                return self.datasets[split]
-            ds = load_split(self.source, split, self.cache_dir)
+            ds = self._parsed(split)
             if split == "train":
                 ds = subset(ds, self.max_train_records, self.seed)
+            elif split == "test":
+                ds = strided(ds, self.test_stride)
             log.info("%s: %d records, %d scored agents", ds.name, len(ds), ds.num_scored_agents)
             self.datasets[split] = ds
         return self.datasets[split]
+
+    def _parsed(self, split: str) -> SceneDataset:
+        """The whole split, parsed once even when two splits name the same files (data.test_split=val)."""
+        if split not in self.parsed:
+            same = [
+                s for s in self.parsed if s != "train" and self.source.files(s) == self.source.files(split)
+            ]
+            if split != "train" and same and self.source.files(split):
+                self.parsed[split] = self.parsed[same[0]]
+            else:
+                self.parsed[split] = load_split(self.source, split, self.cache_dir)
+        return self.parsed[split]
 
     def setup(self, stage: str | None = None) -> None:
         needed = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",), "predict": ("test",)}
@@ -188,4 +223,5 @@ def datamodule_from_config(
         cache_dir=cache_dir,
         max_train_records=cfg.get("max_train_records"),
         seed=seed,
+        test_stride=cfg.get("test_stride", 1),
     )

@@ -39,6 +39,7 @@ from torch.utils.data import DataLoader
 
 from advdo.augment import DirectionalAugment
 from advdo.bounds import DatasetBounds
+from advdo.fit_cache import FitCache
 from advdo.scenes import ITERATES, AttackResult
 from advdo.seeding import derive_seed
 from data.batch import VEHICLE, SceneBatch
@@ -185,6 +186,8 @@ class Adversarial(Regime):
         )
         if deterministic_attack:
             self.attack = _with_option(self.attack, "fixed_latents", True, "regime.deterministic_attack")
+        if hasattr(self.attack, "fit_cache"):  # each record's candidate fits are made once per run
+            self.attack = _with_option(self.attack, "fit_cache", FitCache(), "regime.attack")
         self.curriculum = check_curriculum(curriculum, self.attack)
         self.clean_weight, self.adv_fraction = clean_weight, adv_fraction
         self.clean_weight_start, self.schedule_epochs = clean_weight_start, schedule_epochs

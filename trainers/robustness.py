@@ -61,7 +61,7 @@ from advdo.scenes import SKIP_NAMES, AttackResult, consecutive_windows
 from data.batch import SceneBatch
 from planning.cost import PREDICTIVE_COLLISION_WEIGHT, aggregated_sensitivity, nearby_agents, sensitivities
 from planning.ego import select_ego
-from trainers.metrics import PlanningAwareMetrics, TrajectoryMetrics
+from trainers.metrics import PlanningAwareMetrics, TrajectoryMetrics, per_agent_errors, per_agent_offroad
 from trainers.plotting import plot_scenes
 
 Attack = Callable[[nn.Module, SceneBatch], AttackResult]
@@ -150,8 +150,14 @@ def evaluate_attacks(
     figure_scenes: int = 4,
     bounds: PhysicalBounds | None = None,
     realism: Mapping | None = None,
+    records: dict[str, dict[str, list]] | None = None,
 ) -> dict[str, dict[str, float]]:
     """Per attack name, the flat metrics of the module docstring, over the first `max_batches` batches.
+
+    `records` (a dict, filled per attack name; single-frame attacks): one row per attacked scene with its
+    scene name, frame, scored-agent count `agents` and the sums of the per-agent metrics over those
+    agents, attacked (`minADE_K`, ...) and benign (`benign/minADE_K`, ...), for confidence intervals by
+    a bootstrap over scenes (`trainers.bootstrap`). Their agent-weighted means are the table's values.
 
     `figures` PNGs per attack (first batches with an attacked scene, up to `figure_scenes` scenes each)
     go to `figure_dir` and, like the metrics, to `tb_logger` (a Lightning TensorBoardLogger or a
@@ -204,6 +210,8 @@ def evaluate_attacks(
                         benign_cache[frames] = benign
                 adv = _predict(predictor, adv_in, num_samples, seed + i)
                 tallies[name].update(clean, result, benign, adv, frames, batch.batch_size, i)
+                if records is not None and frames == 1:
+                    scene_records(records.setdefault(name, {}), clean, result, benign, adv, num_samples)
                 if made[name] < figures and bool(result.attacked.any()):
                     _figure(
                         name,
@@ -231,6 +239,30 @@ def evaluate_attacks(
             for key, value in out.items():
                 writer.add_scalar(f"robustness/{name}/{key}", value, 0)
     return results
+
+
+def scene_records(
+    out: dict[str, list], clean: SceneBatch, result: AttackResult, benign: Tensor, adv: Tensor, k: int
+) -> None:
+    """Append one row per attacked scene of `result` to `out` (evaluate_attacks' `records`)."""
+    rows = result.attacked.nonzero().flatten()
+    if not len(rows):
+        return
+    scored = (clean.pred_mask & result.attacked[:, None]).to(torch.float64)
+    sums: dict[str, Tensor] = {"agents": scored.sum(-1)}
+    for prefix, samples, batch in (("", adv, result.batch), ("benign/", benign, clean)):
+        values = per_agent_errors(samples, batch)
+        if batch.maps is not None:
+            values.update(per_agent_offroad(samples, batch))
+        for metric, value in values.items():
+            sums[f"{prefix}{metric}_{k}"] = (value.to(torch.float64) * scored).sum(-1)
+    names = result.batch.scene_name
+    frame = result.batch.frame
+    idx = rows.tolist()
+    out.setdefault("scene", []).extend(names[i] if names else str(i) for i in idx)
+    out.setdefault("frame", []).extend(frame[rows].tolist() if frame is not None else [-1] * len(idx))
+    for key, value in sums.items():
+        out.setdefault(key, []).extend(value[rows].tolist())
 
 
 @contextlib.contextmanager

@@ -18,6 +18,8 @@ num_workers: 0
 bucket_by_agents: false
 train_rotation_deg: null  # training scenes turned by a random multiple of this (degrees); Trajectron++: 15
 max_train_records: null
+# every k-th record of each scene of the test split (robust-training tables: 4, all 185 val scenes)
+test_stride: 1
 source:
   _target_: data.nuscenes.NuScenesSource
   root: ${data.root}

@@ -15,6 +15,8 @@ num_workers: 0
 bucket_by_agents: false
 train_rotation_deg: null  # training scenes turned by a random multiple of this (degrees); Trajectron++: 15
 max_train_records: null
+# every k-th record of each scene of the test split (1: all)
+test_stride: 1
 source:
   _target_: data.synthetic.SyntheticSource
   num_scenes:

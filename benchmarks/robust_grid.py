@@ -1,0 +1,364 @@
+"""The robust-training experiment (Table C) as a resumable grid: fine-tune, evaluate, tabulate, job by job.
+
+    python -m benchmarks.robust_grid --victim trajectron_nuscenes_map \
+        --jobs benign:0,1,2 rob_ours:0,1,2 rob_search:0,1 [--workers 2] [--hours 2.5]
+    python -m benchmarks.robust_grid --victim trajectron_nuscenes_map --table   # the table only
+
+A job is (victim, row, seed): `python train.py victim=<victim> experiment=<row> seed=<seed>` in the job
+dir `<root>/<victim>/<row>/seed<seed>/`, then `python eval.py` of its final weights on the strided val
+subset (`data.test_stride=4`: every 4th record of each of the 185 val scenes) under `--attacks` at the
+paper's 30 steps, with per-scene records. Every row of a victim trains the same optimizer steps from the
+same released checkpoint (the victim config), so the final weights are compared; val is never used to
+select anything (training validates on train:tune).
+
+Resumable at every level, so a stopped session loses at most the epoch in progress:
+- a job whose `result.json` exists is skipped;
+- a job with `checkpoints/last.ckpt` but no `weights.ckpt` resumes training from it
+  (`ckpt_path=.../last.ckpt`);
+- a job with `weights.ckpt` (its final predictor weights, release layout) but no evaluation is evaluated.
+`--hours` stops starting new jobs after that much wall time (a piece of the experiment); running jobs
+finish. After each job the victim's `table.md` / `table.json` are rewritten from every finished job:
+mean over seeds, 95 % CI by a bootstrap over scenes (`trainers.bootstrap`, the same scene draws for
+every job, so differences are paired), the seeds' spread, and the difference to the Benign row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from trainers import bootstrap
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_GRID = ROOT / "benchmarks" / "results" / "robust_grid"
+ATTACKS = ("none", "search_star", "opt_init", "opt_end")
+TABLE_METRICS = ("minADE_5", "minFDE_5", "MR_5", "ORR_5")
+# the paper's Table C (AgentFormer with map, nuScenes; ADE / FDE / MR / ORR), reference-notes §8
+PAPER_TABLE_C = {
+    ("benign", "none"): (1.83, 3.81, 0.282, 0.047),
+    ("benign", "opt_init"): (3.39, 5.75, 0.440, 0.104),
+    ("rob_search", "none"): (2.69, 5.82, 0.378, 0.102),
+    ("rob_search", "opt_init"): (2.81, 5.92, 0.422, 0.138),
+    ("rob_ours", "none"): (2.38, 5.03, 0.351, 0.081),
+    ("rob_ours", "opt_init"): (2.54, 5.21, 0.364, 0.089),
+}
+
+
+@dataclass(frozen=True)
+class Job:
+    victim: str
+    row: str  # a conf/experiment option (benign, rob_ours, ...)
+    seed: int
+
+    def dir(self, root: Path) -> Path:
+        return root / self.victim / self.row / f"seed{self.seed}"
+
+    @property
+    def name(self) -> str:
+        return f"{self.victim}/{self.row}/seed{self.seed}"
+
+
+def parse_jobs(victim: str, specs: Sequence[str]) -> list[Job]:
+    """`row:0,1,2` specs -> jobs; an unknown row (no conf/experiment/<row>.yaml) is an error."""
+    jobs = []
+    for spec in specs:
+        row, sep, seeds = spec.partition(":")
+        if not (ROOT / "conf" / "experiment" / f"{row}.yaml").is_file():
+            raise SystemExit(f"--jobs {spec!r}: no conf/experiment/{row}.yaml")
+        try:
+            jobs += [Job(victim, row, int(s)) for s in (seeds.split(",") if sep else ["0"])]
+        except ValueError:
+            raise SystemExit(f"--jobs {spec!r}: seeds must be integers, e.g. {row}:0,1,2") from None
+    return jobs
+
+
+def run_logged(command: list[str], log: Path, env: dict[str, str]) -> float:
+    """Run `command` from the repository root, appending its output to `log`; seconds taken."""
+    start = time.perf_counter()
+    with log.open("a") as out:
+        out.write(f"\n$ {' '.join(command)}\n")
+        out.flush()
+        proc = subprocess.run(command, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=env)
+    if proc.returncode != 0:
+        raise RuntimeError(f"exit {proc.returncode}: {' '.join(command)} (log: {log})")
+    return time.perf_counter() - start
+
+
+def extract_weights(ckpt_path: Path, out: Path) -> None:
+    """The predictor weights + model config of a training checkpoint (the release layout, no optimizer
+    state), written atomically."""
+    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    state = {k: v for k, v in ckpt["state_dict"].items() if k.startswith("predictor.")}
+    hparams = {"model_config": ckpt["hyper_parameters"]["model_config"]}
+    tmp = out.with_suffix(".tmp")
+    torch.save(
+        {
+            "state_dict": state,
+            "hyper_parameters": hparams,
+            "epoch": ckpt.get("epoch"),
+            "global_step": ckpt.get("global_step"),
+        },
+        tmp,
+    )
+    tmp.replace(out)
+
+
+def run_job(
+    job: Job,
+    root: Path,
+    attacks: Sequence[str],
+    stride: int,
+    train_extra: Sequence[str],
+    eval_extra: Sequence[str],
+    threads: int,
+) -> dict:
+    """Train (or resume) and evaluate one job under every attack it has no records of yet; returns its
+    result (also in result.json)."""
+    d = job.dir(root)
+    d.mkdir(parents=True, exist_ok=True)
+    result_path = d / "result.json"
+    result = json.loads(result_path.read_text()) if result_path.is_file() else None
+    if result is not None and all(a in result["attacks"] for a in attacks):
+        return result
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
+    log = d / "job.log"
+    weights = d / "weights.ckpt"
+    if not weights.is_file():
+        train(job, d, train_extra, log, env)
+    result = result or {
+        "job": job.name,
+        "victim": job.victim,
+        "row": job.row,
+        "seed": job.seed,
+        "attacks": {},
+    }
+    result["train"] = json.loads((d / "train.json").read_text())
+    for attack in attacks:
+        if attack in result["attacks"]:
+            continue
+        out = d / "eval" / attack
+        command = [
+            sys.executable,
+            "eval.py",
+            f"ckpt_path={weights}",
+            "data=nuscenes",
+            "data.test_split=val",
+            f"data.test_stride={stride}",
+            f"attacks=[{attack}]",
+            f"hydra.run.dir={out}",
+            "eval.records=true",
+            "eval.figures=0",
+            "eval.progress=false",
+            "logger=none",
+            *eval_extra,
+        ]
+        seconds = run_logged(command, log, env)
+        metrics = json.loads((out / "robustness.json").read_text())[attack]
+        result["attacks"][attack] = {"metrics": metrics, "seconds": seconds, "command": " ".join(command[1:])}
+        result_path.write_text(json.dumps(result, indent=2))  # after every attack: nothing is lost
+    return result
+
+
+def train(job: Job, d: Path, extra: Sequence[str], log: Path, env: dict[str, str]) -> None:
+    """Fine-tune the job (resuming from checkpoints/last.ckpt if a run was interrupted), then keep only
+    its final predictor weights (`weights.ckpt`) and what it cost (`train.json`)."""
+    last, info_path = d / "checkpoints" / "last.ckpt", d / "train.json"
+    command = [
+        sys.executable,
+        "train.py",
+        f"victim={job.victim}",
+        f"experiment={job.row}",
+        f"seed={job.seed}",
+        f"hydra.run.dir={d}",
+        "logger=none",
+        *extra,
+    ]
+    if last.is_file():
+        command.append(f"ckpt_path={last}")
+    seconds = run_logged(command, log, env)
+    steps_done = torch.load(last, map_location="cpu", weights_only=False).get("global_step")
+    extract_weights(last, d / "weights.ckpt")
+    metrics = json.loads((d / "metrics.json").read_text()) if (d / "metrics.json").is_file() else {}
+    previous = json.loads(info_path.read_text()) if info_path.is_file() else {}
+    info = {
+        "command": " ".join(command[1:]),
+        "seconds": previous.get("seconds", 0.0) + seconds,
+        "optimizer_steps": steps_done,
+        "val": {k: v for k, v in metrics.items() if k.startswith("val")},
+    }
+    info_path.write_text(json.dumps(info, indent=2))
+    shutil.rmtree(d / "checkpoints")  # optimizer state is not needed once the weights are out
+
+
+def finished(root: Path, victim: str) -> list[dict]:
+    """Results of the victim's finished jobs, with their records."""
+    out = []
+    for path in sorted((root / victim).glob("*/seed*/result.json")):
+        result = json.loads(path.read_text())
+        result["records"] = {
+            attack: json.loads((path.parent / "eval" / attack / "records.json").read_text())[attack]
+            for attack in result["attacks"]
+        }
+        out.append(result)
+    return out
+
+
+def _mean(*means: np.ndarray) -> np.ndarray:
+    return np.mean(means, axis=0)
+
+
+def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATES) -> dict:
+    """Table C of a victim from its finished jobs: rows x attacks x metrics, mean over seeds with a
+    scene-bootstrap CI, the seeds' SD, and the paired difference to Benign under the same attack."""
+    results = finished(root, victim)
+    rows: dict[str, list[dict]] = {}
+    for r in results:
+        rows.setdefault(r["row"], []).append(r)
+    cells: dict[str, dict] = {}
+    for row, jobs in rows.items():
+        cells[row] = {
+            "seeds": sorted(j["seed"] for j in jobs),
+            "train_seconds": float(np.mean([j["train"]["seconds"] for j in jobs])),
+            "optimizer_steps": jobs[0]["train"]["optimizer_steps"],
+        }
+        attacks = sorted(set.intersection(*(set(j["records"]) for j in jobs)))
+        for attack in attacks:
+            recs = [j["records"][attack] for j in jobs]
+            cell = {}
+            for metric in TABLE_METRICS:
+                if metric not in recs[0]:
+                    continue
+                est = bootstrap.bootstrap(recs, _mean, metric, replicates=replicates)
+                per_seed = [float(np.sum(r[metric]) / max(np.sum(r["agents"]), 1)) for r in recs]
+                est["seed_sd"] = float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else None
+                est["per_seed"] = per_seed
+                base = rows.get("benign")
+                if base and row != "benign" and all(attack in j["records"] for j in base):
+                    brecs = [j["records"][attack] for j in base]
+                    n = len(recs)
+                    diff = bootstrap.bootstrap(
+                        [*recs, *brecs],
+                        lambda *m, n=n: np.mean(m[:n], 0) - np.mean(m[n:], 0),
+                        metric,
+                        replicates=replicates,
+                    )
+                    est["diff_vs_benign"] = {k: diff[k] for k in ("value", "lo", "hi")}
+                cell[metric] = est
+            cells[row][attack] = cell
+    out = {"victim": victim, "rows": cells}
+    (root / victim / "table.json").write_text(json.dumps(out, indent=2))
+    (root / victim / "table.md").write_text(markdown(out))
+    return out
+
+
+def _fmt(metric: str, value: float) -> str:
+    return f"{100 * value:.1f} %" if metric.startswith(("MR", "ORR")) else f"{value:.3f}"
+
+
+def markdown(out: dict) -> str:
+    lines = [
+        f"# Table C: {out['victim']} (strided val subset, attacked scenes, 30 PGD steps)",
+        "",
+        "Mean over seeds [95 % CI, bootstrap over scenes]; (difference to Benign under the same attack, "
+        "paired over the same scenes [95 % CI]); seed SD in the last column. `python -m "
+        f"benchmarks.robust_grid --victim {out['victim']} --table` rebuilds this from the job results.",
+        "",
+        "| row | seeds | attack | "
+        + " | ".join(TABLE_METRICS)
+        + " | seed SD of minADE_5 | paper (ADE / FDE) |",
+        "|---|---|---|" + "---|" * len(TABLE_METRICS) + "---|---|",
+    ]
+    for row, cell in out["rows"].items():
+        for attack in ATTACKS:
+            if attack not in cell:
+                continue
+            parts = []
+            for metric in TABLE_METRICS:
+                if metric not in cell[attack]:
+                    parts.append("-")
+                    continue
+                e = cell[attack][metric]
+                text = f"{_fmt(metric, e['value'])} [{_fmt(metric, e['lo'])}, {_fmt(metric, e['hi'])}]"
+                if "diff_vs_benign" in e:
+                    d = e["diff_vs_benign"]
+                    text += (
+                        f" ({_fmt(metric, d['value'])} [{_fmt(metric, d['lo'])}, {_fmt(metric, d['hi'])}])"
+                    )
+                parts.append(text)
+            sd = cell[attack].get("minADE_5", {}).get("seed_sd")
+            paper = PAPER_TABLE_C.get((row, attack))
+            lines.append(
+                f"| {row} | {len(cell['seeds'])} | {attack} | "
+                + " | ".join(parts)
+                + f" | {'-' if sd is None else f'{sd:.3f}'} | "
+                + (f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "-")
+                + " |"
+            )
+    lines += [
+        "",
+        "Training cost (wall seconds of the fine-tuning, mean over seeds; same optimizer steps):",
+        "",
+        "| row | optimizer steps | seconds | / benign |",
+        "|---|---:|---:|---:|",
+    ]
+    benign = out["rows"].get("benign", {}).get("train_seconds")
+    for row, cell in out["rows"].items():
+        ratio = f"{cell['train_seconds'] / benign:.2f}" if benign else "-"
+        lines.append(f"| {row} | {cell['optimizer_steps']} | {cell['train_seconds']:.0f} | {ratio} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--victim", required=True, help="a conf/victim option")
+    parser.add_argument("--jobs", nargs="*", default=[], help="row:seed,seed,... (rows: conf/experiment)")
+    parser.add_argument("--root", type=Path, default=DEFAULT_GRID, help="grid directory")
+    parser.add_argument("--attacks", nargs="+", default=list(ATTACKS), help="eval.py attack names")
+    parser.add_argument("--stride", type=int, default=4, help="data.test_stride of the evaluation")
+    parser.add_argument("--workers", type=int, default=2, help="jobs side by side (one thread each)")
+    parser.add_argument("--hours", type=float, default=2.5, help="start no job after this much wall time")
+    parser.add_argument("--train-override", action="append", default=[], help="extra train.py override")
+    parser.add_argument("--eval-override", action="append", default=[], help="extra eval.py override")
+    parser.add_argument("--table", action="store_true", help="only rebuild the table from finished jobs")
+    args = parser.parse_args(argv)
+    if not (ROOT / "conf" / "victim" / f"{args.victim}.yaml").is_file():
+        options = sorted(p.stem for p in (ROOT / "conf" / "victim").glob("*.yaml"))
+        raise SystemExit(f"--victim {args.victim!r}: no conf/victim/{args.victim}.yaml; options: {options}")
+    jobs = parse_jobs(args.victim, args.jobs)
+    start = time.monotonic()
+
+    def work(job: Job) -> None:
+        if time.monotonic() - start > args.hours * 3600:
+            print(f"[skip] {job.name}: past --hours {args.hours}", flush=True)
+            return
+        print(f"[start] {job.name}", flush=True)
+        try:
+            run_job(job, args.root, args.attacks, args.stride, args.train_override, args.eval_override, 1)
+        except RuntimeError as err:
+            print(f"[failed] {job.name}: {err}", flush=True)
+            return
+        table(args.root, args.victim)
+        print(f"[done] {job.name} ({(time.monotonic() - start) / 60:.1f} min)", flush=True)
+
+    with ThreadPoolExecutor(max_workers=max(args.workers, 1)) as pool:
+        list(pool.map(work, jobs))
+    if args.table or not jobs:
+        print(markdown(table(args.root, args.victim)))
+
+
+if __name__ == "__main__":
+    main()

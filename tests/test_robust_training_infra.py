@@ -1,0 +1,304 @@
+"""The robust-training experiment's mechanisms: the stage-1 fit cache, raster reuse, the strided
+evaluation subset, the scene bootstrap, the victim x row job selection and the resumable grid."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from advdo.advdo import AdvDO
+from advdo.bounds import PhysicalBounds
+from advdo.fit_cache import FitCache
+from advdo.scenes import candidate_fits
+from benchmarks import robust_grid
+from trainers import bootstrap
+from trainers.regimes import build_regime
+
+from .factories import make_batch
+from .helpers import compose_config
+
+
+def _with_ids(batch, names=None, frame=0):
+    b, n = batch.agent_mask.shape
+    return batch.replace(
+        agent_id=torch.arange(n).expand(b, n).clone(),
+        scene_name=names or [f"scene-{i}" for i in range(b)],
+        frame=torch.full((b,), frame, dtype=torch.long),
+    )
+
+
+def _fits(batch, cache=None):
+    return candidate_fits(batch.replace(hist=batch.hist.clone()), 1.0, PhysicalBounds(), 5, cache)
+
+
+# ---- fit cache ----
+
+
+def test_fit_cache_serves_a_rotated_record_its_first_fit_rotated():
+    batch = _with_ids(make_batch(4, 4, seed=3))
+    cache = FitCache()
+    _, _, states, controls, fit = _fits(batch, cache)
+    assert len(cache) == len(fit) > 0 and cache.misses == len(fit) and cache.hits == 0
+    angle = torch.tensor([0.3, -2.0, 1.0, 3.0])
+    turned = batch.rotated(angle)
+    _, _, s2, c2, f2 = _fits(turned, cache)
+    assert cache.hits == len(fit)
+    assert torch.equal(c2, controls) and torch.equal(f2, fit)  # controls are rotation invariant
+    eligible, *_ = _fits(batch)
+    scene_of_fit = eligible.nonzero(as_tuple=True)[0]
+    expected_xy = torch.stack(
+        [
+            torch.cos(angle[scene_of_fit])[:, None] * states[..., 0]
+            - torch.sin(angle[scene_of_fit])[:, None] * states[..., 1],
+            torch.sin(angle[scene_of_fit])[:, None] * states[..., 0]
+            + torch.cos(angle[scene_of_fit])[:, None] * states[..., 1],
+        ],
+        -1,
+    )
+    assert torch.allclose(s2[..., :2], expected_xy, atol=1e-4)
+    assert torch.allclose(s2[..., 2], states[..., 2] + angle[scene_of_fit][:, None], atol=1e-5)
+    assert torch.equal(s2[..., 3], states[..., 3])
+    # a fresh fit of the turned scene agrees with the served one (the fit is rotation equivariant up to
+    # its optimiser's round-off)
+    _, _, fresh, _, fresh_fit = _fits(turned)
+    assert (fresh[..., :2] - s2[..., :2]).norm(dim=-1).max() < 0.01
+    assert torch.allclose(fresh_fit, f2, atol=1e-3)
+
+
+def test_fit_cache_keys_on_scene_frame_and_agent_and_refits_a_changed_history():
+    batch = _with_ids(make_batch(2, 4, seed=5))
+    cache = FitCache()
+    _, _, _, controls, _ = _fits(batch, cache)
+    # the same agents in other scenes / frames are other records: no hit
+    _fits(_with_ids(batch, names=["other-0", "other-1"]), cache)
+    _fits(_with_ids(batch, frame=7), cache)
+    assert cache.hits == 0 and len(cache) == 3 * len(controls)
+    # another agent order under the same ids: every fit must follow its own agent, not its slot
+    swapped = batch.replace(agent_id=batch.agent_id.flip(-1))
+    fresh = _fits(swapped)
+    served = _fits(swapped, cache)
+    assert cache.hits == 0  # the ids now name histories the cache holds for other agents: refitted
+    assert torch.allclose(served[3], fresh[3])
+    # a moved history (augmentation, an attack) under a known key is refitted, not served stale
+    moved = batch.replace(hist=batch.hist + torch.tensor([0.0, 0.5]))
+    hits = cache.hits
+    out = _fits(moved, cache)
+    assert cache.hits == hits
+    assert torch.allclose(out[3], _fits(moved)[3])
+    # and the refit replaced the entry
+    _fits(moved, cache)
+    assert cache.hits == hits + len(controls)
+
+
+def test_adversarial_regime_gives_its_training_attack_one_fit_cache(tmp_path):
+    cfg = compose_config("train", ["regime.val_attacks=[]", "regime.selection=clean"], tmp_path)
+    regime = build_regime(cfg, None)
+    assert isinstance(regime.attack, AdvDO) and isinstance(regime.attack.fit_cache, FitCache)
+    step_attack = regime.step_attack((0, 3, 0))
+    assert step_attack.fit_cache is regime.attack.fit_cache  # shared by every step of the run
+
+
+# ---- raster reuse ----
+
+
+@pytest.mark.parametrize("how", ["index", "rotated"])
+def test_converted_raster_is_carried_by_index_and_rotated_not_converted_again(how):
+    maps = make_batch(3, 2, with_maps=True).maps
+    cached = maps.float_image(torch.float32)
+    cached.fill_(0.25)  # a marker no conversion of the 0/255 image can produce
+    out = maps.index(torch.tensor([2, 0])) if how == "index" else maps.rotated(torch.zeros(3))
+    assert (out.float_image(torch.float32) == 0.25).all()
+    assert out.image.shape[0] == (2 if how == "index" else 3)
+
+
+# ---- strided evaluation subset ----
+
+
+@pytest.mark.real_data
+def test_strided_test_split_keeps_every_val_scene(data_root, cache_dir):
+    from data.datamodule import datamodule_from_config
+
+    cfg = compose_config("train", ["data=nuscenes", "data.test_split=val", "data.test_stride=4"])
+    dm = datamodule_from_config(cfg.data, cache_dir)
+    full, sub = dm.dataset("val"), dm.dataset("test")
+    names_full, names_sub = np.asarray(full.arrays.scene_name), np.asarray(sub.arrays.scene_name)
+    assert set(names_sub) == set(names_full) and len(set(names_full)) == 185
+    counts = {s: int((names_full == s).sum()) for s in set(names_full)}
+    assert len(sub) == sum(math.ceil(c / 4) for c in counts.values())
+    assert len(dm.dataset("val")) == len(full)  # validation is not thinned
+
+
+def test_test_stride_must_be_a_positive_integer():
+    from data.datamodule import TrajectoryDataModule
+    from data.tables import DataError
+
+    with pytest.raises(DataError, match="data.test_stride"):
+        TrajectoryDataModule(source=None, test_stride=0)
+
+
+# ---- bootstrap over scenes ----
+
+
+def _clustered(scenes: int, per_scene: int, seed: int, shift: float = 0.0):
+    """Records whose error is a per-scene level (records of a scene perfectly correlated) + noise."""
+    rng = np.random.default_rng(seed)
+    level = rng.normal(3.0, 1.0, scenes)
+    names = np.repeat([f"s{i}" for i in range(scenes)], per_scene)
+    err = np.repeat(level, per_scene) + rng.normal(0, 0.05, scenes * per_scene) + shift
+    return {"scene": names.tolist(), "agents": [1.0] * len(names), "minADE_5": err.tolist()}, level
+
+
+def test_scene_bootstrap_interval_is_that_of_the_scenes_not_of_the_records():
+    records, level = _clustered(60, 24, seed=1)
+    est = bootstrap.mean_ci(records, "minADE_5", replicates=4000)
+    half = (est["hi"] - est["lo"]) / 2
+    expected = 1.96 * level.std(ddof=1) / math.sqrt(60)  # 60 independent scenes, not 1,440 records
+    assert est["scenes"] == 60
+    assert 0.8 * expected < half < 1.2 * expected
+    assert est["lo"] < np.mean(records["minADE_5"]) < est["hi"]
+
+
+def test_paired_difference_cancels_the_scene_levels():
+    a, _ = _clustered(60, 24, seed=2, shift=0.1)
+    b, _ = _clustered(60, 24, seed=2)
+    diff = bootstrap.paired_difference(a, b, "minADE_5", replicates=2000)
+    assert diff["value"] == pytest.approx(0.1, abs=1e-9)
+    assert diff["lo"] > 0.05 and diff["hi"] < 0.15  # scene spread (SD 1 m) cancels; unpaired it would not
+    with pytest.raises(ValueError, match="same scenes"):
+        bootstrap.paired_difference(a, {**b, "scene": ["x"] * len(b["scene"])}, "minADE_5")
+
+
+def test_gain_removed_is_the_share_of_the_attack_gain():
+    clean, _ = _clustered(30, 5, seed=3)
+    attacked = {**clean, "minADE_5": [v + 2.0 for v in clean["minADE_5"]]}
+    robust = {**clean, "minADE_5": [v + 0.5 for v in clean["minADE_5"]]}
+    out = bootstrap.gain_removed(attacked, robust, clean, "minADE_5", replicates=200)
+    assert out["value"] == pytest.approx(0.75) and out["lo"] == pytest.approx(0.75)
+
+
+# ---- victim x row job selection ----
+
+
+@pytest.mark.parametrize("row", ["benign", "rob_ours", "rob_ours_fast", "robusttraj"])
+def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_regime(row):
+    cfg = compose_config("train", ["victim=trajectron_nuscenes_map", f"experiment={row}"])
+    assert cfg.model._target_ == "models.trajectron.Trajectron" and list(cfg.model.node_types) == ["VEHICLE"]
+    assert cfg.data.name == "nuscenes" and cfg.data.train_split == "train:fit"
+    assert cfg.data.val_split == "train:tune" and cfg.trainer.max_epochs == 1
+    assert cfg.init_ckpt.endswith("pretrained/trajectron_nuscenes_map.ckpt")
+    assert cfg.optim.scheduler._target_.endswith("ExponentialLR")
+    expected = "trainers.regimes.Benign" if row == "benign" else "trainers.regimes.Adversarial"
+    assert cfg.regime._target_ == expected
+    if row == "rob_ours_fast":
+        assert cfg.regime.attack_steps == 1 and list(cfg.attack.random_start) == [1.0, 0.05]
+        assert cfg.attack.acc_step == pytest.approx(1.0)
+
+
+def test_two_experiment_overrides_keep_only_the_last_which_is_why_victims_exist():
+    """The documented defect: `experiment=<recipe> experiment=<row>` silently drops the recipe."""
+    cfg = compose_config("train", ["experiment=trajectron_nuscenes", "experiment=rob_ours"])
+    assert cfg.model._target_ != "models.trajectron.Trajectron"  # the recipe was dropped
+    fixed = compose_config("train", ["victim=trajectron_nuscenes_map", "experiment=rob_ours"])
+    assert fixed.model._target_ == "models.trajectron.Trajectron"
+
+
+# ---- the resumable grid ----
+
+
+def _fake_runs(monkeypatch, tmp_path):
+    """run_logged stand-in: records each command and writes what train.py / eval.py would."""
+    commands = []
+
+    def run(command, log, env):
+        commands.append(command)
+        args = dict(a.split("=", 1) for a in command[2:] if "=" in a)
+        out = Path(args["hydra.run.dir"])
+        out.mkdir(parents=True, exist_ok=True)
+        if command[1] == "train.py":
+            (out / "checkpoints").mkdir(exist_ok=True)
+            torch.save(
+                {
+                    "state_dict": {"predictor.w": torch.ones(1), "regime.x": torch.zeros(1)},
+                    "hyper_parameters": {"model_config": {"_target_": "m"}},
+                    "global_step": 7,
+                },
+                out / "checkpoints" / "last.ckpt",
+            )
+            (out / "metrics.json").write_text(json.dumps({"val/minADE_5": 2.0}))
+        else:
+            attack = args["attacks"].strip("[]")
+            records = {"scene": ["a", "b"], "agents": [1.0, 2.0], "minADE_5": [1.0, 4.0]}
+            (out / "records.json").write_text(json.dumps({attack: records}))
+            (out / "robustness.json").write_text(json.dumps({attack: {"minADE_5": 3.0}}))
+        return 1.0
+
+    monkeypatch.setattr(robust_grid, "run_logged", run)
+    return commands
+
+
+def test_grid_trains_evaluates_and_then_skips_a_finished_job(monkeypatch, tmp_path):
+    commands = _fake_runs(monkeypatch, tmp_path)
+    job = robust_grid.Job("trajectron_nuscenes_map", "benign", 0)
+    result = robust_grid.run_job(job, tmp_path, ["none"], 4, [], [], 1)
+    assert [c[1] for c in commands] == ["train.py", "eval.py"]
+    assert "ckpt_path" not in " ".join(commands[0])
+    assert "data.test_stride=4" in commands[1] and "eval.records=true" in commands[1]
+    d = job.dir(tmp_path)
+    weights = torch.load(d / "weights.ckpt", weights_only=True)
+    assert list(weights["state_dict"]) == ["predictor.w"]  # no optimizer / regime state
+    assert not (d / "checkpoints").exists()
+    assert result["train"]["optimizer_steps"] == 7
+    robust_grid.run_job(job, tmp_path, ["none"], 4, [], [], 1)
+    assert len(commands) == 2  # finished: nothing run again
+    robust_grid.run_job(job, tmp_path, ["none", "opt_init"], 4, [], [], 1)
+    assert [c[1] for c in commands[2:]] == ["eval.py"] and "attacks=[opt_init]" in commands[2]
+    assert set(robust_grid.finished(tmp_path, job.victim)[0]["records"]) == {"none", "opt_init"}
+
+
+def test_grid_resumes_training_from_last_ckpt_and_evaluates_existing_weights(monkeypatch, tmp_path):
+    commands = _fake_runs(monkeypatch, tmp_path)
+    job = robust_grid.Job("trajectron_nuscenes_map", "rob_ours", 1)
+    d = job.dir(tmp_path)
+    (d / "checkpoints").mkdir(parents=True)
+    (d / "checkpoints" / "last.ckpt").write_bytes(b"")  # an interrupted run's checkpoint
+    robust_grid.run_job(job, tmp_path, ["none"], 4, [], [], 1)
+    assert f"ckpt_path={d / 'checkpoints' / 'last.ckpt'}" in commands[0]
+    other = robust_grid.Job("trajectron_nuscenes_map", "benign", 1)
+    od = other.dir(tmp_path)
+    od.mkdir(parents=True)
+    (od / "weights.ckpt").write_bytes((d / "weights.ckpt").read_bytes())
+    (od / "train.json").write_text(json.dumps({"seconds": 5.0, "optimizer_steps": 7, "val": {}}))
+    robust_grid.run_job(other, tmp_path, ["none"], 4, [], [], 1)
+    assert [c[1] for c in commands[2:]] == ["eval.py"]  # trained already: only evaluated
+
+
+def test_grid_table_pairs_rows_with_benign_on_the_same_scenes(tmp_path):
+    victim = "v"
+    for row, shift in (("benign", 0.0), ("rob_ours", -0.5)):
+        for seed in (0, 1):
+            d = tmp_path / victim / row / f"seed{seed}"
+            (d / "eval" / "opt_init").mkdir(parents=True)
+            recs, _ = _clustered(20, 3, seed=seed, shift=shift)
+            (d / "eval" / "opt_init" / "records.json").write_text(json.dumps({"opt_init": recs}))
+            (d / "result.json").write_text(
+                json.dumps(
+                    {
+                        "row": row,
+                        "seed": seed,
+                        "attacks": {"opt_init": {}},
+                        "train": {"seconds": 10.0 * (1 + (row != "benign")), "optimizer_steps": 5},
+                    }
+                )
+            )
+    out = robust_grid.table(tmp_path, victim, replicates=500)
+    cell = out["rows"]["rob_ours"]["opt_init"]["minADE_5"]
+    assert cell["diff_vs_benign"]["value"] == pytest.approx(-0.5, abs=1e-9)
+    assert cell["diff_vs_benign"]["hi"] < -0.4  # paired: the scene levels cancel
+    assert len(cell["per_seed"]) == 2 and cell["seed_sd"] is not None
+    assert "| rob_ours | 2 | opt_init |" in (tmp_path / victim / "table.md").read_text()
+    assert "| rob_ours | 5 | 20 | 2.00 |" in (tmp_path / victim / "table.md").read_text()
