@@ -35,9 +35,11 @@ For adaptive evaluation (`advdo.adaptive`): `random_start = [a, kappa]` starts P
 controls plus a uniform draw of those half-widths (m/s^2, 1/m), projected onto the bounds and the tube
 (it is scored as the first iterate, so even a model without useful gradients meets a perturbed input);
 `eot = E` averages l_obj over E predictor calls with fresh latent draws (expectation over
-transformation) at every step. `fixed_latents` (adversarial training's `deterministic_attack`) reseeds
-before every predictor call, so every step sees the same latent draws: the objective becomes a
-deterministic function of the controls (a deterministic path through the CVAE, as RobustTraj describes).
+transformation) at every step. `steps = 0` with a random start (and `iterate="best"`) scores the random
+start alone: one point of a gradient-free random search, kept where it beats the input.
+`fixed_latents` (adversarial training's `deterministic_attack`) reseeds before every predictor call, so
+every step sees the same latent draws: the objective becomes a deterministic function of the controls (a
+deterministic path through the CVAE, as RobustTraj describes).
 """
 
 from __future__ import annotations
@@ -270,7 +272,9 @@ class AdvDO:
             start = self.project(orig_u + noise, orig_u, anchor, dense_orig, dt)
             controls = torch.where(active, start, orig_u)
         scored: list[Tensor] = []  # l_obj of each scored iterate (iterate="last")
-        for i in range(self.steps + 1 if self.steps > 0 else 0):
+        # 0 steps: the input, unless a random start is to be scored (a gradient-free random-search point)
+        iterates = self.steps + 1 if self.steps > 0 or (keep_best and self.random_start is not None) else 0
+        for i in range(iterates):
             final = i == self.steps
             if final and not keep_best:
                 break

@@ -1,6 +1,8 @@
 """Adaptive evaluation: random starts find what PGD cannot on a gradient-masking model, EOT averages
 fresh draws, and the merge keeps each scene's worst candidate."""
 
+import dataclasses
+
 import pytest
 import torch
 from hydra.utils import instantiate
@@ -9,6 +11,7 @@ from torch import nn
 from advdo.adaptive import Adaptive, merge
 from advdo.advdo import AdvDO
 from advdo.losses import l_obj
+from advdo.scenes import NoAttack
 from models.base import Prediction
 from models.constant_velocity import ConstantVelocity
 from tests.factories import make_batch
@@ -88,23 +91,66 @@ def test_merge_keeps_each_rows_chosen_candidate():
         assert out.diagnostics["deviation_max"][i] == source.diagnostics["deviation_max"][i]
 
 
-def test_adaptive_picks_the_worst_candidate_per_scene_on_its_own_draws():
+class Shift:
+    """A stand-in attack: every agent's history of scene b moved by shifts[b] metres along x (the
+    larger the shift, the worse constant velocity's prediction of the unchanged future)."""
+
+    def __init__(self, shifts):
+        self.shifts = torch.tensor(shifts)
+
+    def __call__(self, predictor, batch):
+        base = NoAttack()(predictor, batch)
+        moved = batch.hist + torch.stack([self.shifts, torch.zeros_like(self.shifts)], -1)[:, None, None]
+        return dataclasses.replace(base, batch=base.batch.replace(hist=moved))
+
+
+def test_adaptive_picks_the_worst_candidate_per_scene():
+    """Each scene's worst candidate is known by construction and differs between scenes (a merge that
+    always took candidate 0, or one candidate for all scenes, fails)."""
     batch = make_batch(6, 4, with_maps=False, seed=15)
-    model = TinyPredictor().eval()
+    model = ConstantVelocity(12, 5)
+    shifts = [[0.0, 4.0, 0.0, 2.0, 6.0, 0.5], [3.0, 0.0, 1.0, 8.0, 0.0, 0.0], [1.0, 1.0, 5.0, 0.0, 2.0, 3.0]]
+    adaptive = Adaptive({f"c{i}": {"attack": Shift(s)} for i, s in enumerate(shifts)})
+    out = adaptive(model, batch)
+    attacked = out.attacked
+    assert attacked.sum() >= 4
+    expected = torch.tensor(shifts).abs().argmax(0)
+    assert torch.equal(out.diagnostics["candidate"][attacked], expected[attacked])
+    assert len(set(expected[attacked].tolist())) == 3
+    chosen = torch.tensor(shifts).T[torch.arange(6), out.diagnostics["candidate"]]
+    assert torch.allclose(
+        out.batch.hist[attacked] - batch.hist[attacked],
+        chosen[attacked].view(-1, 1, 1, 1) * torch.tensor([1.0, 0.0]),
+    )
+
+
+def test_adaptive_runs_get_their_own_seeds_never_the_evaluations():
     adaptive = Adaptive(
         {
             "opt_init": {"attack": AdvDO(steps=3), "restarts": 1},
             "opt_end": {"attack": AdvDO(steps=3, mode="opt_end")},
         }
     )
-    out = adaptive(model, batch)
-    runs = [run(model, batch) for _, run in adaptive.runs]
-    scores = torch.stack([adaptive.score(model, r.batch, 5) for r in runs])
-    expected = scores.masked_fill(~torch.stack([r.attacked for r in runs]), -torch.inf).argmax(0)
-    assert torch.equal(out.diagnostics["candidate"], expected)
     assert len({run.seed for _, run in adaptive.runs}) == 2 and all(
         run.seed > 2**20 for _, run in adaptive.runs
     )
+
+
+def test_random_search_candidate_needs_no_gradient():
+    """AdvDO with 0 steps and a random start scores the random start (a point of a random search): on a
+    model with zero input gradients it still finds the gain that 10 PGD steps from the original miss."""
+    batch = make_batch(8, 5, with_maps=False, seed=11)
+    model = Quantised()
+    assert torch.equal(AdvDO(steps=0)(model, batch).batch.hist, batch.hist)  # no random start: the input
+    search = Adaptive({"random_search": {"attack": AdvDO(steps=0, random_start=(1.0, 0.05)), "restarts": 9}})
+    out = search(model, batch)
+    pgd = AdvDO(steps=10)(model, batch)
+    attacked = out.attacked
+    benign = scene_error(model, batch)[attacked]
+    gain = scene_error(model, out.batch)[attacked] - benign
+    pgd_gain = scene_error(model, pgd.batch)[attacked] - benign
+    assert (out.diagnostics["candidate"][attacked] > 0).any()  # a random point beat the input
+    assert gain.mean() > pgd_gain.mean() + 0.1
 
 
 def test_adaptive_config_builds_the_documented_candidates():
@@ -112,6 +158,7 @@ def test_adaptive_config_builds_the_documented_candidates():
     adaptive = instantiate(cfg.attack, _convert_="all")
     modes = [(run.mode, run.steps, run.random_start is not None, run.eot) for _, run in adaptive.runs]
     assert modes.count(("opt_init", 100, True, 1)) == 3 and modes.count(("opt_end", 100, True, 1)) == 3
-    assert ("opt_init", 100, False, 4) in modes and len(modes) == 9
+    assert ("opt_init", 100, False, 4) in modes
+    assert modes.count(("opt_init", 0, True, 1)) == 8 and len(modes) == 18  # the random search
     with pytest.raises(ValueError, match="needs attack.random_start"):
         Adaptive({"x": {"attack": AdvDO(), "restarts": 2}})

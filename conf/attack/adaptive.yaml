@@ -1,8 +1,8 @@
 # Adaptive evaluation (advdo/adaptive.py): per scene the worst of the candidates below, each scored on
 # latent draws that no candidate attacked with (selection_draws) and that the evaluation does not use.
 #   python eval.py ckpt_path=... data=nuscenes data.test_split=val 'attacks=[none,opt_init,adaptive]'
-# Cost: 3 x 4 x 100 = 1,200 PGD steps of predictor forward + input backward per batch, about 40 30-step
-# attacks; use eval.max_batches for a fixed subset.
+# Cost: 3 x 4 x 100 = 1,200 PGD steps of predictor forward + input backward per batch (+ 8 forwards of the
+# random search), about 40 30-step attacks; use eval.max_batches for a fixed subset.
 _target_: advdo.adaptive.Adaptive
 selection_draws: 2   # latent draws averaged to score each candidate
 num_samples: ${data.num_samples}
@@ -40,3 +40,8 @@ candidates:
     attack:
       <<: *advdo
       eot: 4
+  random_search:       # gradient-free: 8 random feasible points inside the bounds and the tube, no PGD
+    restarts: 9        # (restart 0 is the unmodified input), so masked gradients cannot hide a weakness
+    attack:
+      <<: *advdo
+      steps: 0
