@@ -135,3 +135,13 @@ def load_predictor_state(path: str, key: str = "model.predictor_ckpt") -> dict[s
     if not out:
         raise ValueError(f"{key}={path!r} holds no 'predictor.*' weights (a TrajectoryModule checkpoint?)")
     return out
+
+
+def check_predictor(predictor: nn.Module, batch: SceneBatch | None = None, **options) -> list[str]:
+    """Does `predictor` keep this protocol (docs/own_predictor.md)? Every check of `models.conformance`
+    (shapes, frame, finiteness, gradients, masks, determinism, attack hygiene, loss) on `batch` (default:
+    a few generated scenes). Raises `models.conformance.PredictorContractError` listing every problem in
+    words; with `raise_errors=False` returns them (an empty list: it passes)."""
+    from models.conformance import check_predictor as check
+
+    return check(predictor, batch, **options)

@@ -17,6 +17,18 @@ from data.batch import SceneBatch
 from models.base import Prediction, Predictor, agent_frame, from_agent_frame, to_agent_frame
 
 
+def backfilled(hist: Tensor, mask: Tensor) -> Tensor:
+    """`hist` [B, N, H, 2] with every unobserved step (mask false) holding the nearest later, else earlier,
+    observed value: the loaders' fill (`data.tables.backfill`), applied here so that what a batch holds at
+    those steps never matters (unchanged on the loaders' batches, bit for bit)."""
+    h = mask.shape[-1]
+    steps = torch.arange(h, device=mask.device)
+    later = torch.where(mask, steps, h).flip(-1).cummin(-1).values.flip(-1)
+    earlier = torch.where(mask, steps, -1).cummax(-1).values
+    src = torch.where(later < h, later, earlier.clamp(min=0))
+    return hist.gather(2, src[..., None].expand_as(hist))
+
+
 class LSTMPredictor(Predictor):
     def __init__(
         self,
@@ -51,7 +63,7 @@ class LSTMPredictor(Predictor):
     def encode(self, batch: SceneBatch) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor]]:
         """History -> context [B, N, hidden], and the agent frames."""
         frame = agent_frame(batch)
-        hist = to_agent_frame(batch.hist, *frame) / self.scale  # [B, N, H, 2]
+        hist = to_agent_frame(backfilled(batch.hist, batch.hist_mask), *frame) / self.scale  # [B, N, H, 2]
         observed = batch.hist_mask.unsqueeze(-1)
         vel = torch.diff(hist, dim=2, prepend=hist[:, :, :1]) / batch.dt
         vel = torch.where(observed & observed.roll(1, dims=2), vel, torch.zeros_like(vel))

@@ -75,6 +75,8 @@ def test_every_model_option_predicts_and_trains(option, tiny_data, tmp_path):
     overrides = [*SCENES, f"model={option}"]
     if option == "agentformer_dlow":
         overrides.append(f"model.predictor_ckpt={stage1_checkpoint(option, tmp_path)}")
+    if option == "custom":  # names no class (docs/own_predictor.md): a built-in one stands in
+        overrides.append("model._target_=models.lstm.LSTMPredictor")
     model = instantiate(compose_config("train", overrides, output_dir=out).model)
     model.eval()
     with torch.no_grad():

@@ -13,13 +13,14 @@ TRAINABLE = sorted(
     p.stem for p in (CONF / "model").glob("*.yaml") if p.stem not in {"constant_velocity", "agentformer_dlow"}
 )
 TINY = ["data.num_train=24", "data.num_val=8", "data.num_test=8", "data.batch_size=8", "logger=none"]
+# model=custom (docs/own_predictor.md) names no class: a built-in one stands in
+CUSTOM = {"custom": ["model._target_=models.lstm.LSTMPredictor"]}
 
 
 @pytest.mark.parametrize("model", TRAINABLE)
 def test_fast_dev_run_per_model(model, tmp_path):
-    cfg = compose_config(
-        "train", [f"model={model}", "regime=benign", "debug=fast_dev_run", *TINY], output_dir=tmp_path
-    )
+    overrides = [f"model={model}", *CUSTOM.get(model, []), "regime=benign", "debug=fast_dev_run", *TINY]
+    cfg = compose_config("train", overrides, output_dir=tmp_path)
     metrics, _ = train(cfg)
     assert metrics["test/minADE_5"] > 0
     assert (tmp_path / "metrics.json").is_file()
