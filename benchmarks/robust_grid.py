@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.checkpoint import load_checkpoint
 from trainers import bootstrap
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -99,7 +100,7 @@ def run_logged(command: list[str], log: Path, env: dict[str, str]) -> float:
 def extract_weights(ckpt_path: Path, out: Path) -> None:
     """The predictor weights + model config of a training checkpoint (the release layout, no optimizer
     state), written atomically."""
-    ckpt = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+    ckpt = load_checkpoint(ckpt_path, key="robust_grid job checkpoint")
     state = {k: v for k, v in ckpt["state_dict"].items() if k.startswith("predictor.")}
     hparams = {"model_config": ckpt["hyper_parameters"]["model_config"]}
     tmp = out.with_suffix(".tmp")
@@ -188,7 +189,7 @@ def train(job: Job, d: Path, extra: Sequence[str], log: Path, env: dict[str, str
     if last.is_file():
         command.append(f"ckpt_path={last}")
     seconds = run_logged(command, log, env)
-    steps_done = torch.load(last, map_location="cpu", weights_only=False).get("global_step")
+    steps_done = load_checkpoint(last, key="robust_grid job checkpoint").get("global_step")
     extract_weights(last, d / "weights.ckpt")
     metrics = json.loads((d / "metrics.json").read_text()) if (d / "metrics.json").is_file() else {}
     previous = json.loads(info_path.read_text()) if info_path.is_file() else {}
@@ -260,7 +261,41 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
     out = {"victim": victim, "rows": cells}
     (root / victim / "table.json").write_text(json.dumps(out, indent=2))
     (root / victim / "table.md").write_text(markdown(out))
+    tradeoff_plot(out, root / victim / "tradeoff.png")
     return out
+
+
+def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str = "minADE_5") -> Path | None:
+    """Clean vs attacked `metric` per row, 95 % scene-bootstrap CI bars (rows with both attacks only)."""
+    rows = {r: c for r, c in out["rows"].items() if "none" in c and attacked in c and metric in c["none"]}
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for row, cell in rows.items():
+        x, y = cell["none"][metric], cell[attacked][metric]
+        ax.errorbar(
+            x["value"],
+            y["value"],
+            xerr=[[x["value"] - x["lo"]], [x["hi"] - x["value"]]],
+            yerr=[[y["value"] - y["lo"]], [y["hi"] - y["value"]]],
+            fmt="o",
+            capsize=3,
+            label=f"{row} ({len(cell['seeds'])} seed{'s' if len(cell['seeds']) > 1 else ''})",
+        )
+    ax.set_xlabel(f"clean {metric} (m)")
+    ax.set_ylabel(f"{attacked} {metric} (m)")
+    ax.set_title(f"{out['victim']}: clean vs attacked (95 % CI, bootstrap over scenes)", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def _fmt(metric: str, value: float) -> str:

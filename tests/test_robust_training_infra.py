@@ -302,3 +302,14 @@ def test_grid_table_pairs_rows_with_benign_on_the_same_scenes(tmp_path):
     assert len(cell["per_seed"]) == 2 and cell["seed_sd"] is not None
     assert "| rob_ours | 2 | opt_init |" in (tmp_path / victim / "table.md").read_text()
     assert "| rob_ours | 5 | 20 | 2.00 |" in (tmp_path / victim / "table.md").read_text()
+    assert not (tmp_path / victim / "tradeoff.png").exists()  # needs the clean row too
+    for row, seed in [(r, s) for r in ("benign", "rob_ours") for s in (0, 1)]:
+        d = tmp_path / victim / row / f"seed{seed}"
+        (d / "eval" / "none").mkdir()
+        recs, _ = _clustered(20, 3, seed=0)
+        (d / "eval" / "none" / "records.json").write_text(json.dumps({"none": recs}))
+        result = json.loads((d / "result.json").read_text())
+        result["attacks"]["none"] = {}
+        (d / "result.json").write_text(json.dumps(result))
+    robust_grid.table(tmp_path, victim, replicates=100)
+    assert (tmp_path / victim / "tradeoff.png").stat().st_size > 1000
