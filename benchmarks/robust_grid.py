@@ -45,6 +45,8 @@ from trainers import bootstrap
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GRID = ROOT / "benchmarks" / "results" / "robust_grid"
 ATTACKS = ("none", "search_star", "opt_init", "opt_end")
+# rows of the table, in order (`name@K`: the attack with K PGD steps, e.g. the 5-step check of the pilot)
+TABLE_ATTACKS = ("none", "search_star", "opt_init", "opt_end", "opt_init@5")
 TABLE_METRICS = ("minADE_5", "minFDE_5", "MR_5", "ORR_5")
 # the paper's Table C (AgentFormer with map, nuScenes; ADE / FDE / MR / ORR), reference-notes §8
 PAPER_TABLE_C = {
@@ -149,6 +151,7 @@ def run_job(
     for attack in attacks:
         if attack in result["attacks"]:
             continue
+        name, _, steps = attack.partition("@")  # opt_init@5: Opt-init with 5 PGD steps
         out = d / "eval" / attack
         command = [
             sys.executable,
@@ -157,7 +160,8 @@ def run_job(
             "data=nuscenes",
             "data.test_split=val",
             f"data.test_stride={stride}",
-            f"attacks=[{attack}]",
+            f"attacks=[{name}]",
+            *([f"+attack_overrides.{name}.steps={int(steps)}"] if steps else []),
             f"hydra.run.dir={out}",
             "eval.records=true",
             "eval.figures=0",
@@ -166,7 +170,7 @@ def run_job(
             *eval_extra,
         ]
         seconds = run_logged(command, log, env)
-        metrics = json.loads((out / "robustness.json").read_text())[attack]
+        metrics = json.loads((out / "robustness.json").read_text())[name]
         result["attacks"][attack] = {"metrics": metrics, "seconds": seconds, "command": " ".join(command[1:])}
         result_path.write_text(json.dumps(result, indent=2))  # after every attack: nothing is lost
     return result
@@ -209,7 +213,9 @@ def finished(root: Path, victim: str) -> list[dict]:
     for path in sorted((root / victim).glob("*/seed*/result.json")):
         result = json.loads(path.read_text())
         result["records"] = {
-            attack: json.loads((path.parent / "eval" / attack / "records.json").read_text())[attack]
+            attack: json.loads((path.parent / "eval" / attack / "records.json").read_text())[
+                attack.split("@")[0]
+            ]
             for attack in result["attacks"]
         }
         out.append(result)
@@ -316,7 +322,7 @@ def markdown(out: dict) -> str:
         "|---|---|---|" + "---|" * len(TABLE_METRICS) + "---|---|",
     ]
     for row, cell in out["rows"].items():
-        for attack in ATTACKS:
+        for attack in TABLE_ATTACKS:
             if attack not in cell:
                 continue
             parts = []

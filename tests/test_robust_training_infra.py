@@ -258,6 +258,9 @@ def test_grid_trains_evaluates_and_then_skips_a_finished_job(monkeypatch, tmp_pa
     robust_grid.run_job(job, tmp_path, ["none", "opt_init"], 4, [], [], 1)
     assert [c[1] for c in commands[2:]] == ["eval.py"] and "attacks=[opt_init]" in commands[2]
     assert set(robust_grid.finished(tmp_path, job.victim)[0]["records"]) == {"none", "opt_init"}
+    robust_grid.run_job(job, tmp_path, ["opt_init@5"], 4, [], [], 1)  # the pilot's 5-step check
+    assert "attacks=[opt_init]" in commands[3] and "+attack_overrides.opt_init.steps=5" in commands[3]
+    assert set(robust_grid.finished(tmp_path, job.victim)[0]["records"]) == {"none", "opt_init", "opt_init@5"}
 
 
 def test_grid_resumes_training_from_last_ckpt_and_evaluates_existing_weights(monkeypatch, tmp_path):
