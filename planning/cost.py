@@ -60,6 +60,29 @@ def sensitivities(plan: Tensor, samples: Tensor, agents: Tensor, horizon: int = 
     return torch.where(agents, sens, torch.zeros_like(sens))
 
 
+def agent_weights(
+    plan: Tensor,
+    future: Tensor,
+    future_mask: Tensor,
+    agents: Tensor,
+    horizon: int = DEFAULT_HORIZON,
+    offset: float | None = None,
+) -> Tensor:
+    """The PI metrics' per-agent weights [B, N]: the sensitivity of the ego's cost to each agent's
+    **ground-truth future** (future [B, N, T, 2], observed at future_mask [B, N, T]) as the one "prediction"
+    (K = 1), as their `analysis.py` records it (`gt_future_sensitivities`). They depend on the scene only,
+    never on the predictions being scored, so every row of an evaluation (benign and every attack) weighs
+    the same agent alike. Unobserved future steps are moved far away (they never give the minimum gap).
+    `offset` = c gives their commented-out variant 1 + c S_i (every agent counts at least 1); None: S_i.
+    """
+    far = torch.full_like(future, 1e6)
+    gt = torch.where(future_mask[..., None], future, far)[:, :, None]  # [B, N, 1, T, 2]
+    sens = sensitivities(plan, gt, agents, horizon)
+    if offset is not None:
+        sens = torch.where(agents, 1.0 + offset * sens, torch.zeros_like(sens))
+    return sens
+
+
 NEARBY_RADIUS = 5.0  # rho of the AdvDO appendix, m
 
 

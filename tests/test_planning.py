@@ -113,3 +113,106 @@ def test_aggregated_sensitivity_of_the_adversary():
     assert sigma.item() == pytest.approx(THETA4 * math.exp(-1.0), rel=1e-5)
     closer = aggregated_sensitivity(adv - torch.tensor([0.0, 0.6]), others, nearby)
     assert closer.item() > sigma.item()  # ΔSensitivity of moving the adversary 0.6 m closer is positive
+
+
+# --- the wiring in trainers.robustness: ground-truth weights shared by every row, ΔSensitivity ----------
+
+
+def side_by_side(hist_len=4, fut_len=12, dt=0.5):
+    """One scene of four vehicles driving along x: the ego (0) at y = 0 at 5 m/s; agent 1 10 m ahead at
+    y = 2, 5 m/s (time-aligned gap ~10 m: weight ~0); agent 2 1 m behind at y = 2, 6 m/s, beside the ego
+    1 s from now (smallest gap 2 m, at one future step: the largest weight); agent 3 3 m ahead at
+    y = -2.5, 4.5 m/s (smallest gap hypot(1.5, 2.5) at the 6th future step). Current frame: hist_len - 1."""
+    from data.batch import VEHICLE, SceneBatch
+
+    t = (torch.arange(hist_len + fut_len, dtype=torch.float32) - (hist_len - 1)) * dt
+    starts = [(0.0, 0.0, 5.0), (10.0, 2.0, 5.0), (-1.0, 2.0, 6.0), (3.0, -2.5, 4.5)]
+    tracks = torch.stack([torch.stack([x + v * t, torch.full_like(t, y)], -1) for x, y, v in starts])[None]
+    n = len(starts)
+    ones = torch.ones(1, n, dtype=torch.bool)
+    return SceneBatch(
+        hist=tracks[:, :, :hist_len].contiguous(),
+        hist_mask=ones[..., None].expand(1, n, hist_len).clone(),
+        fut=tracks[:, :, hist_len:].contiguous(),
+        fut_mask=ones[..., None].expand(1, n, fut_len).clone(),
+        agent_mask=ones,
+        pred_mask=ones.clone(),
+        heading=torch.zeros(1, n, hist_len),
+        agent_type=torch.full((1, n), VEHICLE),
+        origin=torch.zeros(1, 2),
+        dt=dt,
+        maps=None,
+        scene_name=["side-by-side"],
+        frame=torch.zeros(1, dtype=torch.long),
+    )
+
+
+class SwerveAway:
+    """A scripted attack on agent 2: its last history point moved 3 m away from the ego (y + 3), so a
+    constant-velocity prediction of it leaves the ego's path (an attack that lowers the prediction's
+    sensitivity, not the agent's)."""
+
+    num_frames = 1
+
+    def __call__(self, predictor, batch):
+        from advdo.scenes import AttackResult
+
+        hist = batch.hist.clone()
+        hist[:, 2, -1, 1] += 3.0
+        b = batch.batch_size
+        return AttackResult(
+            batch=batch.replace(hist=hist),
+            adv_index=torch.full((b,), 2),
+            attacked=torch.ones(b, dtype=torch.bool),
+            scene_index=torch.arange(b),
+        )
+
+
+def test_pi_weights_are_the_ground_truth_sensitivities_in_every_row():
+    from models.constant_velocity import ConstantVelocity
+    from planning.cost import agent_weights
+    from trainers.metrics import per_agent_errors
+    from trainers.robustness import evaluate_attacks
+
+    batch = side_by_side()
+    model = ConstantVelocity()
+    out = evaluate_attacks(model, [batch], {"swerve": SwerveAway()}, 5, progress=False)["swerve"]
+    adv_batch = SwerveAway()(model, batch).batch
+    enter = torch.tensor([[False, True, True, True]])  # every scored agent but the ego (agent 0)
+    weight = agent_weights(batch.fut[:, 0], batch.fut, batch.fut_mask, enter)[0]
+    # hand values: S = theta (dbar / 2) exp(-dbar^2 / 4) with the time-aligned gaps of the futures
+    assert weight[2].item() == pytest.approx(THETA6 * math.exp(-1.0), rel=1e-4)
+    gap3 = math.hypot(1.5, 2.5)
+    assert weight[3].item() == pytest.approx(THETA6 * gap3 / 2 * math.exp(-(gap3**2) / 4), rel=1e-4)
+    assert weight[1].item() < 1e-9
+    for prefix, inputs in (("", adv_batch), ("benign/", batch)):
+        ade = per_agent_errors(model(inputs, num_samples=5).samples, batch)["minADE"][0]
+        expected = float((weight * ade).sum() / weight.sum())
+        assert out[f"{prefix}PI-ADE_5"] == pytest.approx(expected, rel=1e-5), prefix
+    assert out["PI_sensitivity_5"] == pytest.approx(out["benign/PI_sensitivity_5"])  # the same weights
+    effective = float(weight.sum() ** 2 / (weight**2).sum())
+    assert out["PI_effective_agents_5"] == pytest.approx(effective, rel=1e-5)
+    # the option of their analysis.py: 1 + c S
+    plus = evaluate_attacks(model, [batch], {"swerve": SwerveAway()}, 5, progress=False, pi_offset=10.0)
+    w10 = torch.tensor([0.0, 1.0, 1.0, 1.0]) + 10 * weight
+    ade = per_agent_errors(model(adv_batch, num_samples=5).samples, batch)["minADE"][0]
+    assert plus["swerve"]["PI-ADE_5"] == pytest.approx(float((w10 * ade).sum() / w10.sum()), rel=1e-5)
+
+
+def test_delta_sensitivity_is_the_adversary_s_change_over_the_nearby_agents():
+    from models.constant_velocity import ConstantVelocity
+    from trainers.robustness import evaluate_attacks
+
+    batch = side_by_side()
+    out = evaluate_attacks(ConstantVelocity(), [batch], {"swerve": SwerveAway()}, 5, progress=False)["swerve"]
+    adv = SwerveAway()(None, batch).batch.hist[:, 2]
+    others = batch.hist
+    valid = torch.tensor([[True, True, False, True]])  # everyone but the adversary
+    nearby = nearby_agents(batch.hist[:, 2], others, valid)
+    assert nearby.tolist() == [[True, False, False, False]]  # agents 1 and 3: never within 5 m
+    orig = batch.hist[:, 2]
+    expected = aggregated_sensitivity(adv, others, nearby) - aggregated_sensitivity(orig, others, nearby)
+    assert out["delta_sensitivity"] == pytest.approx(float(expected[0]), rel=1e-5)
+    assert out["delta_sensitivity_abs"] == pytest.approx(abs(float(expected[0])), rel=1e-5)
+    assert out["delta_sensitivity_scenes"] == 1 and out["delta_sensitivity_agents"] == 1
+    assert float(expected[0]) != 0.0

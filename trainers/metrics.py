@@ -95,8 +95,11 @@ class PlanningAwareMetrics(Metric):
         PI-ADE_K = sum_i S_i minADE_i / sum_i S_i   (likewise PI-FDE_K, PI-MR_K, PI-ORR_K)
 
     over the agents given weights (the non-ego scored agents of scenes with an ego). An agent that cannot
-    affect the ego's cost (S_i = 0) does not count; the units are those of the plain metric. Also
-    `PI_sensitivity_K`: the mean S_i over those agents, and `PI_agents`. DDP-safe (summed states).
+    affect the ego's cost (S_i = 0) does not count; the units are those of the plain metric. The weights
+    are the caller's: `trainers.robustness` gives the sensitivities to the ground-truth futures
+    (`planning.cost.agent_weights`), the same in every row. Also `PI_sensitivity_K`: the mean S_i over
+    those agents, `PI_effective_agents_K`: (sum_i S_i)^2 / sum_i S_i^2 (Kish's effective number of
+    agents the weighted means rest on), and `PI_agents`. DDP-safe (summed states).
     """
 
     full_state_update = False
@@ -105,7 +108,7 @@ class PlanningAwareMetrics(Metric):
     def __init__(self, num_samples: int, **kwargs) -> None:
         super().__init__(**kwargs)
         self.num_samples = num_samples
-        for name in ("ADE", "FDE", "MR", "ORR", "weight", "map_weight", "agents"):
+        for name in ("ADE", "FDE", "MR", "ORR", "weight", "weight_sq", "map_weight", "agents"):
             self.add_state(name, default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, samples: Tensor, batch: SceneBatch, weight: Tensor, agents: Tensor) -> None:
@@ -116,6 +119,7 @@ class PlanningAwareMetrics(Metric):
         for name, key in (("ADE", "minADE"), ("FDE", "minFDE"), ("MR", "MR")):
             setattr(self, name, getattr(self, name) + (errors[key].to(torch.float64) * w).sum())
         self.weight += w.sum()
+        self.weight_sq += (w**2).sum()
         self.agents += agents.sum()
         if batch.maps is not None:
             off = per_agent_offroad(samples.detach(), batch)["ORR"].to(torch.float64)
@@ -128,6 +132,7 @@ class PlanningAwareMetrics(Metric):
         if self.agents > 0:
             out[f"PI_sensitivity_{k}"] = (self.weight / self.agents).float()
         if self.weight > 0:
+            out[f"PI_effective_agents_{k}"] = (self.weight**2 / self.weight_sq).float()
             for name in ("ADE", "FDE", "MR"):
                 out[f"PI-{name}_{k}"] = (getattr(self, name) / self.weight).float()
         if self.map_weight > 0:

@@ -23,8 +23,9 @@ dict (K = `num_samples`):
   `similarity_undefined/<name>` (how many histories it was undefined for).
 - Planning-aware (docs/planning_metrics.md; single-frame rows): `PI-ADE_K`, `PI-FDE_K`, `PI-MR_K`,
   `PI-ORR_K` (per-agent errors weighted by the ego's planning-cost sensitivity to each agent's
-  prediction, over the non-ego scored agents of attacked scenes with an ego; `benign/PI-...` the same
-  on the benign predictions), `PI_sensitivity_K` (mean weight), `PI_agents`, `no_ego` (attacked scenes
+  ground-truth future, the same weights in every row, over the non-ego scored agents of attacked scenes
+  with an ego; `benign/PI-...` the same on the benign predictions), `PI_sensitivity_K` (mean weight),
+  `PI_effective_agents_K` ((sum w)^2 / sum w^2), `PI_agents`, `no_ego` (attacked scenes
   without an ego); `delta_sensitivity` (the AdvDO appendix's ΔSensitivity of the adversary to the agents
   within 5 m, adversarial minus original, mean over scenes with such agents), `delta_sensitivity_abs`
   (its magnitude), `delta_sensitivity_scenes`, `delta_sensitivity_agents` (how many enter).
@@ -59,7 +60,7 @@ from advdo.bounds import PhysicalBounds
 from advdo.realism import SIMILARITIES, curve_similarity, history_deviation, violation_rate
 from advdo.scenes import SKIP_NAMES, AttackResult, consecutive_windows
 from data.batch import SceneBatch
-from planning.cost import PREDICTIVE_COLLISION_WEIGHT, aggregated_sensitivity, nearby_agents, sensitivities
+from planning.cost import PREDICTIVE_COLLISION_WEIGHT, agent_weights, aggregated_sensitivity, nearby_agents
 from planning.ego import select_ego
 from trainers.metrics import PlanningAwareMetrics, TrajectoryMetrics, per_agent_errors, per_agent_offroad
 from trainers.plotting import plot_scenes
@@ -124,6 +125,7 @@ PLANNING_COLUMNS = (
     "PI-ORR_{K}",
     "benign/PI-ADE_{K}",
     "PI_sensitivity_{K}",
+    "PI_effective_agents_{K}",
     "PI_agents",
     "no_ego",
     "delta_sensitivity",
@@ -151,6 +153,7 @@ def evaluate_attacks(
     bounds: PhysicalBounds | None = None,
     realism: Mapping | None = None,
     records: dict[str, dict[str, list]] | None = None,
+    pi_offset: float | None = None,
 ) -> dict[str, dict[str, float]]:
     """Per attack name, the flat metrics of the module docstring, over the first `max_batches` batches.
 
@@ -162,6 +165,7 @@ def evaluate_attacks(
     `figures` PNGs per attack (first batches with an attacked scene, up to `figure_scenes` scenes each)
     go to `figure_dir` and, like the metrics, to `tb_logger` (a Lightning TensorBoardLogger or a
     SummaryWriter). `bounds` / `realism` (tol, iterations, factor) configure the violation rate.
+    `pi_offset` = c weighs the PI metrics by 1 + c S_i instead of S_i (`planning.cost.agent_weights`).
     """
     if figures and figure_dir is None and tb_logger is None:
         raise ValueError("figures > 0 needs a figure_dir or a tb_logger")
@@ -170,7 +174,9 @@ def evaluate_attacks(
     device = _device(predictor)
     floors: dict = {}  # the unattacked histories' violations, shared by the attacks (same agents)
     tallies = {
-        name: _Tally(num_samples, bounds, dict(realism or {}), device, getattr(attack, "eps", None), floors)
+        name: _Tally(
+            num_samples, bounds, dict(realism or {}), device, getattr(attack, "eps", None), floors, pi_offset
+        )
         for name, attack in attacks.items()
     }
     seconds = dict.fromkeys(attacks, 0.0)
@@ -310,8 +316,10 @@ class _Tally:
         device: torch.device,
         eps: float | None = None,
         floors: dict | None = None,
+        pi_offset: float | None = None,
     ) -> None:
         self.k, self.bounds, self.realism, self.eps = k, bounds, realism, eps
+        self.pi_offset = pi_offset  # None: PI weights S_i; c: 1 + c S_i
         # the unattacked histories' violations, shared by the attacks of one evaluation (same agents)
         self.floors = {} if floors is None else floors
         self.metrics = {group: TrajectoryMetrics(k).to(device) for group in GROUPS}
@@ -377,8 +385,10 @@ class _Tally:
         enter = out.pred_mask & has_ego[:, None] & (agents != ego[:, None])
         rows = torch.arange(len(ego), device=out.device)
         plan = clean.fut[rows, ego.clamp(min=0)]  # the ego's ground-truth future
-        self.planning[""].update(adv, out, sensitivities(plan, adv, enter), enter)
-        self.planning["benign/"].update(benign, clean, sensitivities(plan, benign, enter), enter)
+        # one weight per agent from the ground-truth futures (their analysis.py), shared by both rows
+        weight = agent_weights(plan, clean.fut, clean.fut_mask, enter, offset=self.pi_offset)
+        self.planning[""].update(adv, out, weight, enter)
+        self.planning["benign/"].update(benign, clean, weight, enter)
         h = clean.hist_len
         if h not in PREDICTIVE_COLLISION_WEIGHT:
             return  # no learned weight for this horizon (e.g. ETH/UCY's 8 steps)
