@@ -199,6 +199,19 @@ def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_re
         assert cfg.attack.acc_step == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("victim", ["trajectron_nuscenes_map", "agentformer_small_dlow_nuscenes_map"])
+def test_victim_builds_the_architecture_of_its_release(victim):
+    """The victim's model config must rebuild exactly the released predictor it fine-tunes."""
+    from omegaconf import OmegaConf
+
+    from models.checkpoint import load_checkpoint
+
+    cfg = compose_config("train", [f"victim={victim}", "experiment=benign"])
+    stored = load_checkpoint(cfg.init_ckpt, key="init_ckpt")["hyper_parameters"]["model_config"]
+    mine = OmegaConf.to_container(cfg.model, resolve=True)
+    assert {k: v for k, v in mine.items() if k in stored} == stored
+
+
 def test_two_experiment_overrides_keep_only_the_last_which_is_why_victims_exist():
     """The documented defect: `experiment=<recipe> experiment=<row>` silently drops the recipe."""
     cfg = compose_config("train", ["experiment=trajectron_nuscenes", "experiment=rob_ours"])
