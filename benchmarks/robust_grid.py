@@ -304,6 +304,47 @@ def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str
     return path
 
 
+def compare(
+    root: Path, victim: str, row: str, reference: str, replicates: int = bootstrap.DEFAULT_REPLICATES
+) -> str:
+    """Markdown: `row` - `reference` per attack and metric (means over each row's seeds), paired over the
+    same scenes, 95 % scene-bootstrap CI; e.g. the pilot's fast recipe against PGD-10."""
+    jobs: dict[str, list[dict]] = {row: [], reference: []}
+    for r in finished(root, victim):
+        if r["row"] in jobs:
+            jobs[r["row"]].append(r)
+    if not jobs[row] or not jobs[reference]:
+        raise SystemExit(f"--compare: no finished jobs of {row if not jobs[row] else reference} for {victim}")
+    lines = [
+        f"# {victim}: {row} ({len(jobs[row])} seeds) - {reference} ({len(jobs[reference])} seeds)",
+        "",
+        "Paired over the same scenes, 95 % CI by a bootstrap over scenes; negative: lower error than the "
+        "reference.",
+        "",
+        "| attack | " + " | ".join(TABLE_METRICS) + " |",
+        "|---|" + "---|" * len(TABLE_METRICS),
+    ]
+    for attack in TABLE_ATTACKS:
+        if not all(attack in j["records"] for j in jobs[row] + jobs[reference]):
+            continue
+        a = [j["records"][attack] for j in jobs[row]]
+        b = [j["records"][attack] for j in jobs[reference]]
+        n = len(a)
+        cells = []
+        for metric in TABLE_METRICS:
+            if metric not in a[0]:
+                cells.append("-")
+                continue
+            d = bootstrap.bootstrap(
+                [*a, *b], lambda *m, n=n: np.mean(m[:n], 0) - np.mean(m[n:], 0), metric, replicates=replicates
+            )
+            cells.append(f"{_fmt(metric, d['value'])} [{_fmt(metric, d['lo'])}, {_fmt(metric, d['hi'])}]")
+        lines.append(f"| {attack} | " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + "\n"
+    (root / victim / f"compare_{row}_vs_{reference}.md").write_text(text)
+    return text
+
+
 def _fmt(metric: str, value: float) -> str:
     return f"{100 * value:.1f} %" if metric.startswith(("MR", "ORR")) else f"{value:.3f}"
 
@@ -375,6 +416,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--train-override", action="append", default=[], help="extra train.py override")
     parser.add_argument("--eval-override", action="append", default=[], help="extra eval.py override")
     parser.add_argument("--table", action="store_true", help="only rebuild the table from finished jobs")
+    parser.add_argument(
+        "--compare", nargs=2, metavar=("ROW", "REFERENCE"), help="paired differences of two rows (the pilot)"
+    )
     args = parser.parse_args(argv)
     if not (ROOT / "conf" / "victim" / f"{args.victim}.yaml").is_file():
         options = sorted(p.stem for p in (ROOT / "conf" / "victim").glob("*.yaml"))
@@ -397,7 +441,9 @@ def main(argv: Sequence[str] | None = None) -> None:
 
     with ThreadPoolExecutor(max_workers=max(args.workers, 1)) as pool:
         list(pool.map(work, jobs))
-    if args.table or not jobs:
+    if args.compare:
+        print(compare(args.root, args.victim, *args.compare))
+    elif args.table or not jobs:
         print(markdown(table(args.root, args.victim)))
 
 

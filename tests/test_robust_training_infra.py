@@ -329,3 +329,5 @@ def test_grid_table_pairs_rows_with_benign_on_the_same_scenes(tmp_path):
         (d / "result.json").write_text(json.dumps(result))
     robust_grid.table(tmp_path, victim, replicates=100)
     assert (tmp_path / victim / "tradeoff.png").stat().st_size > 1000
+    text = robust_grid.compare(tmp_path, victim, "rob_ours", "benign", replicates=200)
+    assert "| opt_init | -0.500 [" in text and "| none | 0.000 [" in text
