@@ -5,8 +5,9 @@ agents' K predicted futures with their current positions and box sizes, and the 
 return the planned ego states [B, T + 1, 4] = (x, y, heading, speed) every dt (index 0: now), batched
 over the B scenes with no Python loop over scenes.
 
-- `RuleBasedPlanner` (after STRIVE, Rempe et al. 2022): follows the route's lane centre; its speed follows
-  the logged speed profile and an IDM law brakes for the nearest predicted conflict in its lane corridor.
+- `RuleBasedPlanner` (after STRIVE, Rempe et al. 2022): follows the route's lane centre; its speed is IDM
+  (Treiber et al. 2000): free road towards the target speed, braking for the nearest predicted conflict
+  in its lane corridor.
   It cannot swerve, so it never leaves the lane, and it cannot dodge what comes at it from the side.
 - `LatticeMPCPlanner` (conformal lattice after McNaughton et al. 2011, then MPC): samples lateral
   offsets x speed profiles in the route's Frenet frame, scores them (collision with the predicted agents'
@@ -15,6 +16,11 @@ over the B scenes with no Python loop over scenes.
 
 Time steps: plans have T = `horizon` steps of dt (0.5 s on nuScenes); the rule-based speed law and the
 MPC run on `substeps` finer steps, collisions are scored on `check_substeps` steps per dt.
+
+What a planner knows: its state, the predictions, the raster, the route's geometry (the ego's logged path,
+standing for the route a navigation system gives; `Route.progress`, the logged arc positions, is not
+passed: `Route.geometry()`) and a target speed known at the rollout's start (`PlanningInput.target_speed`,
+the ego's speed there). Nothing else of the logged future reaches a planner.
 """
 
 from __future__ import annotations
@@ -39,7 +45,7 @@ class PlanningInput:
     """What a planner sees at one planning time."""
 
     state: Tensor  # [B, 4] ego (x, y, heading, speed), scene frame
-    frame: int  # index of the planning time in the route's logged track (`Route.progress`)
+    frame: int  # index of the planning time in the world's frames (for bookkeeping; no logged future)
     samples: Tensor  # [B, N, K, T, 2] predicted futures of the agents
     agents: Tensor  # [B, N] bool: predictions to respect (real agents other than the ego)
     current: Tensor  # [B, N, 2] the agents' current positions (where their predictions start)
@@ -49,6 +55,11 @@ class PlanningInput:
     route: Route
     maps: RasterMap | None
     dt: float
+    target_speed: Tensor | None = None  # [B] m/s, the free-road speed (None: the current speed)
+
+    def target(self) -> Tensor:
+        """[B] the free-road target speed (the current speed where none is given)."""
+        return self.state[:, 3] if self.target_speed is None else self.target_speed
 
 
 def _smoothstep(x: Tensor) -> Tensor:
@@ -68,14 +79,10 @@ def predicted_paths(inp: PlanningInput, substeps: int) -> tuple[Tensor, Tensor]:
     return path, heading
 
 
-def logged_speed_law(
-    route: Route, s: Tensor, v: Tensor, frame: Tensor, dt: float, gain_pos: float, gain_speed: float
-) -> Tensor:
-    """Acceleration [B, ...] that follows the logged progress: a PD law on the gap to the logged arc
-    position at fractional frame `frame` and on the logged speed there."""
-    ref = route.logged(frame)
-    ref_v = (route.logged(frame + 0.5) - route.logged(frame - 0.5)) / dt
-    return gain_pos * (ref - s) + gain_speed * (ref_v - v)
+def free_road_law(v: Tensor, target: Tensor, acc_max: float, delta: float) -> Tensor:
+    """IDM's free-road acceleration [B] acc_max (1 - (v / v0)^delta) towards the target speed v0 [B]
+    (v0 floored at 0.1 m/s: a stopped ego's target keeps it, almost, where it is)."""
+    return acc_max * (1 - (v / target.clamp(min=0.1)) ** delta)
 
 
 class RuleBasedPlanner:
@@ -90,8 +97,8 @@ class RuleBasedPlanner:
       current speed, would be at about that time (within the half lengths + `conflict_buffer` metres): a
       standing obstacle at the first arc position where it is predicted inside the corridor, until it is
       predicted to have left it (+ `clear_time`).
-    The free-road term follows the route's logged speed profile; the smaller of the two is applied,
-    within [-decel_max, acc_max].
+    The free-road term is IDM's, towards the target speed (`PlanningInput.target`); the smaller of the
+    two is applied, within [-decel_max, acc_max].
     """
 
     def __init__(
@@ -106,8 +113,7 @@ class RuleBasedPlanner:
         corridor_margin: float = 0.3,
         conflict_buffer: float = 3.0,
         clear_time: float = 1.0,
-        gain_pos: float = 0.5,
-        gain_speed: float = 1.0,
+        delta: float = 4.0,
         settle_time: float = 2.0,
     ) -> None:
         if horizon < 1 or substeps < 1:
@@ -118,9 +124,20 @@ class RuleBasedPlanner:
         self.acc_max, self.decel, self.decel_max = acc_max, decel, decel_max
         self.gap_min, self.headway, self.corridor_margin = gap_min, headway, corridor_margin
         self.conflict_buffer, self.clear_time = conflict_buffer, clear_time
-        self.gain_pos, self.gain_speed, self.settle_time = gain_pos, gain_speed, settle_time
+        self.delta, self.settle_time = delta, settle_time
 
     def __call__(self, inp: PlanningInput) -> Tensor:
+        f = self.substeps
+        s_all, v_all, d_all = self.speed_profile(inp)
+        s_t, v_t, d_t = s_all[:, ::f], v_all[:, ::f], d_all[:, ::f]  # [B, T+1]
+        xy, _ = inp.route.at(s_t, d_t)
+        xy = torch.cat([inp.state[:, None, :2], xy[:, 1:]], 1)
+        heading = path_headings(xy, inp.state[:, 2])
+        return torch.cat([xy, heading[..., None], v_t[..., None]], -1)
+
+    def speed_profile(self, inp: PlanningInput) -> tuple[Tensor, Tensor, Tensor]:
+        """Arc positions s, speeds v and lateral offsets d [B, T substeps + 1] of the plan, every
+        dt / substeps (the lattice planner's IDM candidate too)."""
         route, f = inp.route, self.substeps
         h = inp.dt / f
         steps = self.horizon * f
@@ -152,7 +169,7 @@ class RuleBasedPlanner:
         entry = torch.where(yields, entry, torch.inf).flatten(1)  # [B, N K]
         last = last.flatten(1)
         ss, vs = [s], [v]
-        frame0 = torch.full_like(s, float(inp.frame))
+        target = inp.target()
         sqrt_ab = 2 * (self.acc_max * self.decel) ** 0.5
         for j in range(steps):
             ahead = (so_d[..., j] > s[:, None, None]) & agents
@@ -170,32 +187,28 @@ class RuleBasedPlanner:
             v_lead = v_obs.gather(1, lead[:, None])[:, 0]
             star = self.gap_min + (v * self.headway + v * (v - v_lead) / sqrt_ab).clamp(min=0)
             a_idm = self.acc_max * (1 - (star / g.clamp(min=0.1)) ** 2)
-            a_free = logged_speed_law(route, s, v, frame0 + j / f, inp.dt, self.gain_pos, self.gain_speed)
+            a_free = free_road_law(v, target, self.acc_max, self.delta)
             a = torch.where(torch.isfinite(g), torch.minimum(a_free, a_idm), a_free)
             a = a.clamp(-self.decel_max, self.acc_max)
             s = s + v * h
             v = (v + a * h).clamp(min=0)
             ss.append(s)
             vs.append(v)
-        s_t = torch.stack(ss, 1)[:, ::f]  # [B, T+1]
-        v_t = torch.stack(vs, 1)[:, ::f]
-        xy, _ = route.at(s_t, d_ego[:, ::f])
-        xy = torch.cat([inp.state[:, None, :2], xy[:, 1:]], 1)
-        heading = path_headings(xy, inp.state[:, 2])
-        return torch.cat([xy, heading[..., None], v_t[..., None]], -1)
+        return torch.stack(ss, 1), torch.stack(vs, 1), d_ego
 
 
 class LatticeMPCPlanner:
     """Conformal lattice in the route frame scored on the predictions, tracked by MPC (module docstring).
 
     Candidates: every lateral target offset (reached with a smoothstep over `settle_time`) x every speed
-    profile (each constant acceleration of `accelerations`, clipped at speed 0, plus the logged speed
-    profile). Cost per candidate (weights `w_*`):
+    profile (each constant acceleration of `accelerations`, clipped at speed 0, plus the rule-based
+    planner's IDM profile: free road towards the target speed, car following and yielding on the
+    predictions). Cost per candidate (weights `w_*`):
     - collision: mean over the K samples of max over agents and time of relu(1 - clearance / margin),
       clearance between the disc covers of the ego's and the agents' boxes (`planning.geometry`);
     - off-road: share of time steps where a corner or the centre of the ego's box is off the raster;
-    - progress: shortfall (and, at half the weight, overshoot) of the final arc position against the
-      logged one, relative to the logged progress over the horizon;
+    - progress: shortfall (and, at half the weight, overshoot) of the final arc position along the route
+      against driving on at the target speed, relative to that distance;
     - comfort: mean squared longitudinal and lateral acceleration (/ 4 m^2/s^4), plus |offset| / 3.5 m.
     MPC: the best candidate's positions are tracked by the controls (acceleration, curvature) of the
     bicycle model at dt / substeps, started from the inverse model of the candidate and improved by
@@ -215,8 +228,6 @@ class LatticeMPCPlanner:
         w_offroad: float = 4.0,
         w_progress: float = 2.0,
         w_comfort: float = 0.2,
-        gain_pos: float = 0.5,
-        gain_speed: float = 1.0,
         substeps: int = 4,
         iterations: int = 100,
         lr: float = 0.05,
@@ -243,9 +254,12 @@ class LatticeMPCPlanner:
         self.settle_time, self.check_substeps, self.margin = settle_time, check_substeps, margin
         self.w_collision, self.w_offroad = w_collision, w_offroad
         self.w_progress, self.w_comfort = w_progress, w_comfort
-        self.gain_pos, self.gain_speed = gain_pos, gain_speed
         self.substeps, self.iterations, self.lr, self.w_control = substeps, iterations, lr, w_control
         self.bounds = PhysicalBounds(**{"acc_min": -8.0, "acc_max": 2.0, "speed_max": 20.0, **(bounds or {})})
+        # the IDM candidate: the rule-based planner's speed law on the MPC's steps, within its bounds
+        self.follower = RuleBasedPlanner(
+            horizon, substeps, acc_max=self.bounds.acc_max, decel_max=-self.bounds.acc_min
+        )
 
     def candidates(self, inp: PlanningInput) -> tuple[Tensor, Tensor, Tensor]:
         """Frenet candidates s, d and speeds v [B, C, T f + 1] every dt / substeps (f = substeps),
@@ -263,16 +277,10 @@ class LatticeMPCPlanner:
         s = s0[:, None] + torch.cat(
             [torch.zeros_like(v[..., :1]), torch.cumsum((v[..., 1:] + v[..., :-1]) / 2 * h, -1)], -1
         )
-        # the logged speed profile (the free-road law of the rule-based planner)
-        sl, vl = [s0[:, 0]], [v0[:, 0]]
-        for j in range(steps):
-            frame = torch.full_like(sl[-1], inp.frame + j / f)
-            a = logged_speed_law(inp.route, sl[-1], vl[-1], frame, inp.dt, self.gain_pos, self.gain_speed)
-            vn = (vl[-1] + a.clamp(self.bounds.acc_min, self.bounds.acc_max) * h).clamp(min=0)
-            sl.append(sl[-1] + (vl[-1] + vn) / 2 * h)
-            vl.append(vn)
-        s = torch.cat([s, torch.stack(sl, 1)[:, None]], 1)  # [B, P+1, Tf+1]
-        v = torch.cat([v, torch.stack(vl, 1)[:, None]], 1)
+        # the IDM profile (the rule-based planner's speed law: target speed, car following, yielding)
+        sl, vl, _ = self.follower.speed_profile(inp)
+        s = torch.cat([s, sl[:, None]], 1)  # [B, P+1, Tf+1]
+        v = torch.cat([v, vl[:, None]], 1)
         target = inp.state.new_tensor(self.offsets)  # [O]
         d = d0[:, None] + (target[None, :, None] - d0[:, None]) * _smoothstep(time / self.settle_time)
         b, p, o = s.shape[0], s.shape[1], d.shape[1]
@@ -307,7 +315,8 @@ class LatticeMPCPlanner:
             offroad = off.any(-1).to(xy.dtype).mean(-1)
         else:
             offroad = torch.zeros_like(collision)
-        ref = inp.route.logged(torch.full_like(s[:, :1, 0], float(inp.frame + self.horizon)))  # [B, 1]
+        # progress along the route against driving on at the target speed (nothing of the log's speed)
+        ref = s[:, :1, 0] + inp.target()[:, None] * (self.horizon * inp.dt)  # [B, 1]
         scale = (ref - s[:, :1, 0]).clamp(min=5.0)
         final = s[..., -1]
         progress = (torch.relu(ref - final) + 0.5 * torch.relu(final - ref - 2.0)) / scale

@@ -142,6 +142,8 @@ def simulate(
     ego_track = world.track[rows, world.ego].clone()  # [B, F, 2]: logged, then overwritten as driven
     ego_heading = world.heading[rows, world.ego].clone()
     state = world.ego_start(start)
+    target = state[:, 3].clone()  # the free-road target speed: the ego's speed at the start, held
+    route = world.route.geometry()  # the planners see the route's path, not the logged progress
     executed, plan, calls, j = [state], None, 0, 0
     for k in range(steps):
         if plan is None or replan:
@@ -161,9 +163,10 @@ def simulate(
                     current_heading=window.heading[:, :, -1],
                     sizes=world.sizes,
                     ego_size=world.sizes[rows, world.ego],
-                    route=world.route,
+                    route=route,
                     maps=world.batch.maps,
                     dt=world.batch.dt,
+                    target_speed=target,
                 )
             )
             j = 0

@@ -5,9 +5,10 @@ logged positions (history and future), resampled every `spacing` metres along th
 smoothed, and extended straight ahead beyond the last logged point (plans may outrun the log). Where the
 raster shows the lane's edges on both sides within `search` metres (a divider, or the end of the
 drivable area), the path is moved to the middle between them by at most `max_shift` metres: the logged
-ego drives near, not exactly on, its lane centre. The logged arc position of every frame (`progress`)
-is the route's speed profile: when the log stops (red lights and stop signs are not in the data), the
-planners stop there too.
+ego drives near, not exactly on, its lane centre. The route's geometry stands for the route a navigation
+system gives the ego; the logged arc position of every frame (`progress`) is kept for the record and for
+tests, and left out of what the planners see (`Route.geometry()`): their speed comes from a target speed
+and the predictions, never from how fast the logged driver went.
 
 Frenet coordinates: arc position s along the route (metres from its first point) and signed lateral
 offset d (positive to the left).
@@ -35,7 +36,11 @@ class Route:
     points: Tensor  # [B, S, 2] scene frame
     heading: Tensor  # [B, S] radians, unwrapped along the route
     spacing: float  # metres between samples
-    progress: Tensor  # [B, F] arc position of the logged ego at every frame of its track
+    progress: Tensor | None  # [B, F] arc position of the logged ego at every frame; None for planners
+
+    def geometry(self) -> Route:
+        """The route without the logged progress: what a planner may see."""
+        return Route(points=self.points, heading=self.heading, spacing=self.spacing, progress=None)
 
     def at(self, s: Tensor, d: Tensor) -> tuple[Tensor, Tensor]:
         """Scene-frame positions [B, ..., 2] and route headings [B, ...] of Frenet (s, d) [B, ...]
@@ -68,6 +73,8 @@ class Route:
     def logged(self, frames: Tensor) -> Tensor:
         """The logged arc position [B, ...] at fractional frame indices `frames` [B, ...] of the track;
         after its last frame the log is continued at its final speed."""
+        if self.progress is None:
+            raise ValueError("this route carries no logged progress (planners see the geometry only)")
         b, f = self.progress.shape
         x = frames.reshape(b, -1)
         i0 = x.floor().clamp(0, f - 2)

@@ -106,6 +106,16 @@ class Standing(torch.nn.Module):
         return Prediction(samples=fut[:, :, None].expand(-1, -1, num_samples, -1, -1).clone())
 
 
+class Extrapolating(torch.nn.Module):
+    """Constant velocity from the last two history steps (reads the history only)."""
+
+    def forward(self, batch: SceneBatch, num_samples: int = 5) -> Prediction:
+        last, prev = batch.hist[:, :, -1], batch.hist[:, :, -2]
+        steps = torch.arange(1, batch.fut_len + 1, dtype=last.dtype)[:, None]
+        fut = last[:, :, None] + steps * (last - prev)[:, :, None]
+        return Prediction(samples=fut[:, :, None].expand(-1, -1, num_samples, -1, -1).clone())
+
+
 class Counting(torch.nn.Module):
     """Wraps a predictor; keeps every input batch."""
 
@@ -163,6 +173,25 @@ def test_rule_based_never_leaves_a_straight_road_the_mpc_swerves():
         assert float((rule[..., 1] - LANE).abs().max()) < 0.3  # in the middle of its lane
         mpc = simulate(world, Truth(), PLANNERS["mpc"](), start, T, replan, 3).states
         assert float((mpc[..., 1] - LANE).abs().max()) > 1.0  # the same predictions make the MPC swerve
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_planners_never_read_the_logged_speed(name):
+    """Two logs with the same path and history that differ after the current frame (one drives on at
+    10 m/s, one brakes to a stop): the planners' plans and rollouts are the same in both worlds, since
+    nothing of the logged future but the route's geometry reaches them. A slower car drives ahead."""
+    leader = straight(40.0, LANE, 6.0)
+    worlds = [
+        World.from_batch(scene(torch.stack([ego, leader])[None]), torch.tensor([0]), torch.tensor([1]), H)
+        for ego in (straight(0.0, LANE, 10.0), braking(0.0, LANE, 10.0, 5.0))
+    ]
+    assert not torch.allclose(worlds[0].route.progress[0, OPEN:], worlds[1].route.progress[0, OPEN:])
+    for start, replan in LOOPS.values():
+        runs = [simulate(w, Extrapolating(), PLANNERS[name](), start, T, replan, 3).states for w in worlds]
+        # the two routes' samples differ by rounding (their logs have other segments), which the MPC's
+        # Adam steps amplify to centimetres; a planner that reads the logged speed differs by metres
+        assert torch.allclose(runs[0], runs[1], atol=0.1), (start, float((runs[0] - runs[1]).abs().max()))
+        assert float(runs[0][0, -1, 3]) > 4.0  # it drove on behind the leader, not stopping as one log did
 
 
 def test_closed_loop_requeries_the_predictor_on_each_new_history():
