@@ -234,15 +234,17 @@ def test_events_match_hand_computed_times():
     assert bool(ev["collision"][0]) and int(ev["collision_agent"][0]) == 1
     assert float(ev["collision_time"][0]) == pytest.approx(2.6)  # the first 0.1 s step after contact
     assert not bool(ev["offroad"][0]) and not bool(ev["hard_brake"][0])
-    # drifting right at 1 m/s from the lane centre: the centre leaves the road (y < -3.5) after 1.75 s;
-    # braking 10 -> 7 m/s in one step is -6 m/s^2
+    # drifting right at 1 m/s from the lane centre (heading 0): the footprint's right corners (0.95 m
+    # right of the centre) leave the road (y < -3.5, the raster's nearest pixel) after 0.8 s, so off road
+    # at the first 0.1 s step after it, 0.9 s (the centre would leave after 1.75 s: 1.8 s at 0.1 s steps,
+    # 2.0 s at the 0.5 s steps); braking 10 -> 7 m/s in one step is -6 m/s^2
     drift = states.clone()
     drift[:, 0] = 2.0 * t
     drift[:, 1] = LANE - t
     drift[3:, 3] = 7.0
     ev = events(world, Rollout(states=drift[None], start=OPEN, predictor_calls=1))
     assert not bool(ev["collision"][0])
-    assert bool(ev["offroad"][0]) and float(ev["offroad_time"][0]) == pytest.approx(2.0)
+    assert bool(ev["offroad"][0]) and float(ev["offroad_time"][0]) == pytest.approx(0.9)
     assert bool(ev["hard_brake"][0]) and float(ev["min_acc"][0]) == pytest.approx(-6.0)
 
 
@@ -292,3 +294,86 @@ def test_entry_point_writes_the_table_and_per_scene_records(tmp_path):
     assert calls["open"] == 1 and calls["closed"] == cfg.data.fut_len  # the closed loop replans every step
     table = (tmp_path / "planning.md").read_text()
     assert "| Collisions |" in table and "| Off road |" in table
+
+
+def scripted(x0: float, y: float, speed: float) -> torch.Tensor:
+    """Ego states [T + 1, 4] driving along x at a constant speed and lateral position, heading 0."""
+    t = torch.arange(T + 1, dtype=torch.float32) * DT
+    return torch.stack(
+        [x0 + speed * t, torch.full_like(t, y), torch.zeros_like(t), torch.full_like(t, speed)], -1
+    )
+
+
+def test_collisions_are_classified_as_nuplan_does_and_fault_follows_the_type():
+    from planning.rollout import ACTIVE_FRONT, ACTIVE_LATERAL, ACTIVE_REAR, STOPPED_EGO, STOPPED_TRACK
+
+    def cutting(y0: float) -> torch.Tensor:  # 1 m behind the ego, moving right at 1 m/s
+        track = straight(-1.0, y0, 10.0)
+        track[:, 1] = y0 - (torch.arange(HL + T, dtype=torch.float32) - (HL - 1)) * DT
+        return track
+
+    cases = {  # other agent, ego states, (type, at fault)
+        "parked car ahead": (straight(30.0, LANE, 0.0), scripted(0.0, LANE, 10.0), (STOPPED_TRACK, True)),
+        "slower leader": (straight(15.0, LANE, 3.0), scripted(0.0, LANE, 10.0), (ACTIVE_FRONT, True)),
+        "follower, ego slow": (straight(-12.0, LANE, 10.0), scripted(0.0, LANE, 2.0), (ACTIVE_REAR, False)),
+        "follower, ego stopped": (
+            straight(-12.0, LANE, 10.0),
+            scripted(0.0, LANE, 0.0),
+            (STOPPED_EGO, False),
+        ),
+        "cut-in, ego in its lane": (cutting(1.75), scripted(0.0, LANE, 10.0), (ACTIVE_LATERAL, False)),
+        "cut-in, ego on the divider": (cutting(2.5), scripted(0.0, -0.3, 10.0), (ACTIVE_LATERAL, True)),
+    }
+    tracks = torch.stack([torch.stack([straight(0.0, LANE, 10.0), other]) for other, _, _ in cases.values()])
+    b = len(cases)
+    world = World.from_batch(
+        scene(tracks), torch.zeros(b, dtype=torch.long), torch.ones(b, dtype=torch.long), H
+    )
+    states = torch.stack([s for _, s, _ in cases.values()])
+    ev = events(world, Rollout(states=states, start=OPEN, predictor_calls=1))
+    assert bool(ev["collision"].all())
+    for i, (name, (_, _, (kind, fault))) in enumerate(cases.items()):
+        assert int(ev["collision_type"][i]) == kind, name
+        assert bool(ev["collision_at_fault"][i]) == fault, name
+        assert bool(ev["at_fault_adv"][i]) == fault, name  # agent 1 is the adversary here
+    assert (
+        bool(ev["collision_rear"][2]) and bool(ev["collision_rear"][3]) and not bool(ev["collision_rear"][1])
+    )
+    assert float(ev["at_fault_time"][1]) == pytest.approx(1.5)  # 15 - 7 t < 4.6: after 1.49 s
+
+
+def test_attacked_history_joins_the_recorded_future_without_a_jump():
+    world = leader_scene()
+    end = HL  # first future frame
+    hist = world.batch.hist.clone()
+    hist[0, 1, -4:, 1] += torch.tensor([0.25, 0.5, 0.75, 1.0])  # an attack ending 1 m to the left
+    attacked = world.with_history(hist, world.batch.heading)
+    track, recorded = attacked.track[0, 1], world.track[0, 1]
+    assert torch.equal(track[:end], hist[0, 1])  # it drives its adversarial history
+    step, step_rec = track[1:] - track[:-1], recorded[1:] - recorded[:-1]
+    # no step differs from the recorded one by more than the faded share of the offset (1 m / 4 frames);
+    # splicing the history onto the recorded future would jump by the whole 1 m at frame end
+    assert float((step - step_rec).norm(dim=-1)[end - 1 :].max()) <= 0.25 + 1e-5
+    assert torch.allclose(track[end + 3 :], recorded[end + 3 :])  # back on its track after 4 frames
+    assert torch.equal(attacked.track[0, 0], world.track[0, 0])  # the other agents are untouched
+    assert torch.equal(attacked.recorded[0], world.track)  # the recorded tracks stay as recorded
+
+
+def test_annotation_overlaps_are_judged_on_the_recorded_boxes_in_every_world():
+    # scene 0: agent 1 recorded 2.5 m beside the ego (no overlap); the attack moves it 1 m towards the
+    # ego at the start frame (overlap): a real collision of the attacked world, counted.
+    # scene 1: agent 1 recorded overlapping the ego's box at the start (an annotation overlap); the
+    # attack moves it 1 m away: still an annotation overlap, skipped in the attacked world too.
+    ego = straight(0.0, LANE, 10.0)
+    tracks = torch.stack([torch.stack([ego, straight(3.0, LANE + y, 10.0)]) for y in (2.5, 1.5)])
+    world = World.from_batch(
+        scene(tracks), torch.zeros(2, dtype=torch.long), torch.ones(2, dtype=torch.long), H
+    )
+    hist = world.batch.hist.clone()
+    hist[0, 1, -1, 1] -= 1.0
+    hist[1, 1, -1, 1] += 1.0
+    attacked = world.with_history(hist, world.batch.heading)
+    run = Rollout(states=torch.stack([scripted(0.0, LANE, 10.0)] * 2), start=OPEN, predictor_calls=1)
+    benign, adv = events(world, run), events(attacked, run)
+    assert not bool(benign["collision"].any())
+    assert adv["collision"].tolist() == [True, False]
