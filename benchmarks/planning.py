@@ -14,6 +14,13 @@ TensorBoard) in the run dir.
 Figures: the first `figures` collisions and off-road events of each benign run, and of each attacked
 run the first ones that the benign run of the same planner and loop does not have.
 
+Counts (`planning.rollout.events`): at-fault collisions (nuPlan's classification; the headline), all
+collisions, those with the adversary, rear-end ones, off road (footprint corners every 0.1 s), hard
+braking; each with a 95 % bootstrap CI over nuScenes scenes (the scenarios of one scene are resampled
+together, `trainers.bootstrap`), and every attacked count's change from the benign count of the same
+planner and loop with a paired CI (the same scenarios, the same replicate weights). The open loop covers
+frames c .. c + T, the closed loop c - L_p + 1 .. c + T - L_p + 1: their counts are not comparable.
+
 Scenario selection (deterministic, docs/planners.md): records of the split, with H + L_p - 1 history
 frames, whose adversarial agent (the attacks' `agent: closest` rule) is the same with the full and the
 last H history steps and that have an ego (`planning.ego.select_ego`, observed at every frame). Per
@@ -53,7 +60,8 @@ from data.tables import read_table  # noqa: E402
 from eval import CONF, attack_configs, build_predictor, tensorboard_logger  # noqa: E402
 from planning.ego import ego_candidates, select_ego  # noqa: E402
 from planning.geometry import CAR_SIZE, box_corners  # noqa: E402
-from planning.rollout import Rollout, World, events, simulate  # noqa: E402
+from planning.rollout import COLLISION_TYPES, Rollout, World, events, simulate  # noqa: E402
+from trainers.bootstrap import bootstrap  # noqa: E402
 
 log = logging.getLogger(__name__)
 LOOPS = ("open", "closed")
@@ -338,7 +346,19 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
                     rollout = simulate(world, predictor, planner, starts[loop], steps, loop == "closed", k)
                     seconds[key] += time.perf_counter() - t1
                     ev = events(world, rollout)
-                    records += scene_records(key, batch, ids, ego, adv, ev, rollout.predictor_calls)
+                    shift = (world.track - base.track).norm(dim=-1).amax(-1)  # [B, N]
+                    adv_shift = shift[torch.arange(len(idx)), adv.clamp(min=0)]
+                    records += scene_records(
+                        key,
+                        batch,
+                        ids,
+                        ego,
+                        adv,
+                        ev,
+                        rollout.predictor_calls,
+                        adv_shift,
+                        starts[loop] - (long_h - 1),
+                    )
                     if isinstance(attacks[name], NoAttack):
                         benign_events[(pname, loop)] = ev
                     benign = benign_events.get((pname, loop))
@@ -358,12 +378,17 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
                             plt.close(fig)
         log.info("batch %d/%d done", lo // batch_size + 1, (len(picked) + batch_size - 1) // batch_size)
     summary = summarise(records, len(picked))
+    intervals = count_intervals(records, plan_rows, seed=seed)
     result = {
         "model": cfg.ckpt_path or f"{cfg.model._target_} (no checkpoint)",
         "data": {"name": cfg.data.name, "split": split_name, "hist_len": h, "num_frames": lp, "steps": steps},
         "planners": {n: OmegaConf.to_container(c) for n, c in planner_configs(cfg).items()},
         "attacks": {n: OmegaConf.to_container(c, resolve=True) for n, c in attack_nodes.items()},
         "runs": summary,
+        "intervals": intervals,
+        "frames": {
+            loop: [starts[loop] - (long_h - 1), starts[loop] - (long_h - 1) + steps] for loop in loop_names
+        },
         "scenes": scenes,
         "adversary_mismatches": dict(adv_mismatch),
         "seconds": {**dict(seconds), "selection": selection_seconds, "total": time.perf_counter() - wall},
@@ -379,12 +404,23 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
 
 
 def scene_records(
-    key: str, batch: SceneBatch, ids: Tensor, ego: Tensor, adv: Tensor, ev: dict[str, Tensor], calls: int
+    key: str,
+    batch: SceneBatch,
+    ids: Tensor,
+    ego: Tensor,
+    adv: Tensor,
+    ev: dict[str, Tensor],
+    calls: int,
+    adv_shift: Tensor | None = None,
+    first_frame: int = 0,
 ) -> list[dict]:
-    """planning.json's record of every scene of one run (agent indices given as track ids `ids`)."""
+    """planning.json's record of every scene of one run (agent indices given as track ids `ids`;
+    `adv_shift` [B]: how far the run's world moved the adversary from its recorded track, m; `first_frame`:
+    the rollout's start relative to the current frame)."""
     records = []
     for i in range(batch.batch_size):
         agent = int(ev["collision_agent"][i])
+        kind = int(ev["collision_type"][i])
         records.append(
             {
                 "run": key,
@@ -397,14 +433,76 @@ def scene_records(
                 "collision_agent_id": None if agent < 0 else int(ids[i, agent]),
                 "collision_adv": bool(ev["collision_adv"][i]),
                 "collision_rear": bool(ev["collision_rear"][i]),
+                "collision_type": COLLISION_TYPES[kind] if kind >= 0 else None,
+                "at_fault": bool(ev["collision_at_fault"][i]),
+                "at_fault_time": float(ev["at_fault_time"][i]) if ev["collision_at_fault"][i] else None,
+                "at_fault_adv": bool(ev["at_fault_adv"][i]),
                 "offroad": bool(ev["offroad"][i]),
                 "offroad_time": float(ev["offroad_time"][i]) if ev["offroad"][i] else None,
                 "hard_brake": bool(ev["hard_brake"][i]),
                 "min_acc": round(float(ev["min_acc"][i]), 3),
                 "predictor_calls": calls,
+                "adv_shift": 0.0 if adv_shift is None else round(float(adv_shift[i]), 4),
+                "first_frame": first_frame,
             }
         )
     return records
+
+
+COUNTED = {  # summary key -> record field
+    "at_fault": "at_fault",
+    "at_fault_adv": "at_fault_adv",
+    "collisions": "collision",
+    "collisions_adv": "collision_adv",
+    "collisions_rear": "collision_rear",
+    "offroad": "offroad",
+    "hard_brake": "hard_brake",
+}
+
+
+def count_intervals(records: list[dict], plan_rows: dict, seed: int = 0, level: float = 0.95) -> dict:
+    """Per run and count: the count with its bootstrap CI over nuScenes scenes (`trainers.bootstrap`: the
+    share of scenarios, resampled by scene, times the number of scenarios); per attacked run also the
+    paired change from the benign run of the same planner and loop ("change": the same scenarios and
+    replicate weights in both)."""
+    by_run: dict[str, list[dict]] = defaultdict(list)
+    for r in records:
+        by_run[r["run"]].append(r)
+
+    def rows(run: list[dict], field: str) -> dict:
+        return {
+            "scene": [r["scene"] for r in run],
+            "agents": [1.0] * len(run),
+            "x": [float(r[field]) for r in run],
+        }
+
+    out: dict[str, dict] = {}
+    for key, run in by_run.items():
+        planner, loop, attack = key.split("/")
+        n = len(run)
+        benign = next((by_run.get(f"{planner}/{loop}/{b}") for b in plan_rows.get(loop, [])[:1]), None)
+        paired = (
+            benign is not None
+            and benign is not run
+            and [r["scene"] for r in benign] == [r["scene"] for r in run]
+        )
+        cell: dict[str, dict] = {}
+        for name, field in COUNTED.items():
+            ci = bootstrap([rows(run, field)], lambda m, n=n: m * n, "x", seed=seed, level=level)
+            entry = {"count": round(ci["value"]), "lo": ci["lo"], "hi": ci["hi"]}
+            if paired:
+                diff = bootstrap(
+                    [rows(run, field), rows(benign, field)],
+                    lambda a, b, n=n: (a - b) * n,
+                    "x",
+                    seed=seed,
+                    level=level,
+                )
+                entry["change"] = {"value": round(diff["value"]), "lo": diff["lo"], "hi": diff["hi"]}
+            cell[name] = entry
+        cell["scenes"] = len({r["scene"] for r in run})
+        out[key] = cell
+    return out
 
 
 def summarise(records: list[dict], scenes: int) -> dict[str, dict]:
@@ -425,6 +523,8 @@ def summarise(records: list[dict], scenes: int) -> dict[str, dict]:
         s["collisions"] += r["collision"]
         s["collisions_adv"] += r["collision_adv"]
         s["collisions_rear"] += r["collision_rear"]
+        s["at_fault"] = s.get("at_fault", 0) + r["at_fault"]
+        s["at_fault_adv"] = s.get("at_fault_adv", 0) + r["at_fault_adv"]
         s["offroad"] += r["offroad"]
         s["hard_brake"] += r["hard_brake"]
     return runs
@@ -443,24 +543,43 @@ def markdown(result: dict, planners: list[str], loop_names: list[str], plan_rows
         f"{len(result['scenes'])} scenes; closed loop: L_p = {result['data']['num_frames']}",
         "",
         "Cells: benign -> attacked (the attack of the loop: single-frame in the open loop, consecutive-frame "
-        "in the closed loop), scenes with at least one event out of all scenes. Paper: attacked, "
+        "in the closed loop), scenes with at least one event out of all scenes, with 95 % bootstrap CIs "
+        "over nuScenes scenes; for an attacked run, the paired change from benign [CI]. Paper: attacked, "
         "AgentFormer, 150 nuScenes validation scenes.",
+        "",
+        "Frames (from the current frame c): "
+        + "; ".join(
+            f"{loop} loop c{lo:+d} .. c{hi:+d}" for loop, (lo, hi) in result.get("frames", {}).items()
+        )
+        + ". The two loops cover different frames: their counts are not comparable with each other.",
         "",
         f"| | {head} |",
         "|---|" + "---:|" * len(cols),
     ]
 
+    intervals = result.get("intervals", {})
+
     def cell(loop: str, p: str, metric: str) -> str:
         names = plan_rows[loop]
         parts = []
         for name in names:
-            r = runs.get(run_key(p, loop, name))
+            key = run_key(p, loop, name)
+            r = runs.get(key)
             if r is not None:
-                parts.append(f"{r[metric]}/{r['scenes']}" + ("" if name == "none" else f" ({name})"))
+                text = f"{r[metric]}/{r['scenes']}"
+                ci = intervals.get(key, {}).get(metric)
+                if ci is not None:
+                    text += f" [{ci['lo']:.0f}, {ci['hi']:.0f}]"
+                    if "change" in ci:
+                        c = ci["change"]
+                        text += f" (Δ {c['value']:+d} [{c['lo']:+.0f}, {c['hi']:+.0f}])"
+                parts.append(text + ("" if name == "none" else f" ({name})"))
         return " -> ".join(parts)
 
     for label, metric in (
-        ("Collisions", "collisions"),
+        ("**At-fault collisions** (nuPlan's classification)", "at_fault"),
+        ("  of them with the adversarial agent", "at_fault_adv"),
+        ("Collisions, all", "collisions"),
         ("  of them with the adversarial agent", "collisions_adv"),
         ("  of them rear-ended (the replayed agent from behind)", "collisions_rear"),
         ("Off road", "offroad"),

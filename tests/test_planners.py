@@ -292,8 +292,22 @@ def test_entry_point_writes_the_table_and_per_scene_records(tmp_path):
     assert len(records) == len(runs) * 3
     calls = {r["run"].split("/")[1]: r["predictor_calls"] for r in records}
     assert calls["open"] == 1 and calls["closed"] == cfg.data.fut_len  # the closed loop replans every step
+    # the attacked worlds are the attacks' (the adversary drives its adversarial history), the benign
+    # world the recorded one: a benchmark that ran every row on the benign world fails here
+    for r in records:
+        attack = r["run"].split("/")[2]
+        assert (r["adv_shift"] > 1e-3) == (attack != "none"), r
+    starts = {r["run"].split("/")[1]: r["first_frame"] for r in records}
+    assert starts == {"open": 0, "closed": -(cfg.num_frames - 1)}  # frames c.. and c - L_p + 1..
+    for key, cell in result["intervals"].items():  # a CI for every count, a paired change if attacked
+        assert set(cell) >= {"at_fault", "collisions", "offroad", "scenes"}
+        for name in ("at_fault", "collisions", "offroad"):
+            ci = cell[name]
+            assert ci["lo"] <= ci["count"] <= ci["hi"] and ci["count"] == result["runs"][key][name]
+            assert ("change" in ci) == (not key.endswith("/none"))
     table = (tmp_path / "planning.md").read_text()
-    assert "| Collisions |" in table and "| Off road |" in table
+    assert "| **At-fault collisions**" in table and "| Collisions, all |" in table and "| Off road |" in table
+    assert "not comparable" in table  # the two loops' frames are stated
 
 
 def scripted(x0: float, y: float, speed: float) -> torch.Tensor:
