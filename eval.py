@@ -26,6 +26,7 @@ from torch.utils.data import DataLoader
 
 from advdo.bounds import PhysicalBounds
 from data.datamodule import datamodule_from_config
+from models.checkpoint import exit_on_checkpoint_error, instantiate_predictor, load_checkpoint
 from trainers import regimes
 from trainers.module import check_checkpoint_data, load_predictor
 from trainers.robustness import evaluate_attacks, report
@@ -93,17 +94,18 @@ def _attack_choice() -> str:
         return "attack"
 
 
-def build_predictor(cfg: DictConfig) -> nn.Module:
-    """The checkpoint's predictor (its stored model config), or `model` untrained without ckpt_path."""
+def build_predictor(cfg: DictConfig, key: str = "ckpt_path") -> nn.Module:
+    """The checkpoint's predictor (its stored model config), or `model` untrained without ckpt_path;
+    `key` names where the checkpoint came from in a CheckpointError (`--ckpts` for benchmarks.transfer)."""
     if cfg.get("ckpt_path"):
-        predictor, hparams = load_predictor(cfg.ckpt_path, map_location=cfg.device)
+        predictor, hparams = load_predictor(cfg.ckpt_path, map_location=cfg.device, key=key)
         model_config = hparams.get("model_config", {})
-        check_checkpoint_data(model_config, cfg.data, cfg.ckpt_path)
+        check_checkpoint_data(model_config, cfg.data, cfg.ckpt_path, key)
         log.info(
             "predictor %s from %s (the model group is ignored)", model_config.get("_target_"), cfg.ckpt_path
         )
     else:
-        predictor = instantiate(cfg.model)
+        predictor = instantiate_predictor(cfg.model)
         if predictor.trainable:
             log.warning("no ckpt_path: evaluating an untrained %s", type(predictor).__name__)
     return predictor.to(cfg.device)
@@ -145,6 +147,8 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         L.seed_everything(cfg.seed)
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
+    if cfg.get("ckpt_path"):  # a bad file fails now, not after the dataset bounds (loaded again below)
+        load_checkpoint(cfg.ckpt_path, key="ckpt_path")
     configs = attack_configs(cfg)
     if any(c.get("bounds") == "stats" and OmegaConf.is_missing(c, "stats") for c in configs.values()):
         stats = str(dataset_bounds(cfg))
@@ -200,7 +204,8 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="eval")
 def main(cfg: DictConfig) -> None:
-    evaluate(cfg)
+    with exit_on_checkpoint_error():  # one line naming the file, no traceback
+        evaluate(cfg)
 
 
 if __name__ == "__main__":

@@ -23,8 +23,17 @@ from lightning.pytorch.callbacks import LearningRateMonitor
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from data.datamodule import TrajectoryDataModule, datamodule_from_config
-from models.base import load_predictor_state
-from trainers.module import TrajectoryModule, check_checkpoint_data
+from models.checkpoint import (
+    CheckpointError,
+    check_model_config,
+    exit_on_checkpoint_error,
+    instantiate_predictor,
+    load_checkpoint,
+    load_weights,
+    predictor_state,
+    stored_model_config,
+)
+from trainers.module import SafeCheckpointIO, TrajectoryModule, check_checkpoint_data
 from trainers.regimes import Regime, attack_config, build_attacks, build_regime, with_steps
 from trainers.robustness import evaluate_attacks, format_table, report
 
@@ -35,7 +44,7 @@ def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule | None = None
     """The module; `datamodule` supplies the training split's statistics when a `search` attack needs them."""
     optim = cfg.optim
     return TrajectoryModule(
-        predictor=instantiate(cfg.model),
+        predictor=instantiate_predictor(cfg.model),
         num_samples=cfg.data.num_samples,
         optimizer=instantiate(optim.optimizer),
         scheduler=instantiate(optim.scheduler) if optim.get("scheduler") else None,
@@ -47,19 +56,39 @@ def build_module(cfg: DictConfig, datamodule: TrajectoryDataModule | None = None
     )
 
 
-def init_weights(module: TrajectoryModule, path: str, key: str = "init_ckpt") -> None:
+def init_weights(
+    module: TrajectoryModule, path: str, key: str = "init_ckpt", data_cfg: DictConfig | None = None
+) -> None:
     """Start from the predictor weights of a checkpoint (fine-tuning): optimiser, schedule and epoch count
-    start afresh, unlike resuming with ckpt_path. The architectures must match (config key `key`)."""
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"{key}={path!r}: no such checkpoint file")
-    state = load_predictor_state(path, key=key)
-    try:
-        module.predictor.load_state_dict(state)
-    except RuntimeError as err:
-        raise ValueError(
-            f"{key}={path!r} does not match the configured model ({type(module.predictor).__name__}): {err}"
-        ) from err
+    start afresh, unlike resuming with ckpt_path. The architectures (and, given `data_cfg`, the history /
+    future lengths) must match; CheckpointError naming the config key `key` otherwise."""
+    ckpt = load_checkpoint(path, key=key)
+    hparams = ckpt.get("hyper_parameters")
+    stored = hparams.get("model_config") if isinstance(hparams, dict) else None
+    if stored is not None:  # optional here (weights are what counts), but then a predictor's, of this data
+        stored = check_model_config(stored, path, key)
+        if data_cfg is not None:
+            check_checkpoint_data(stored, data_cfg, path, key)
+    load_weights(module.predictor, predictor_state(ckpt, path, key), path, key)
     log.info("initialised %s from %s", type(module.predictor).__name__, path)
+
+
+def resume_state(cfg: DictConfig, path: str) -> tuple[dict, str]:
+    """Before `fit(ckpt_path=...)`: the file is a training checkpoint (safely loaded) of the configured
+    data, with the optimiser and loop state that resuming restores; CheckpointError otherwise. Returns
+    its predictor weights and model class, for `load_weights` to check against the built model."""
+    ckpt = load_checkpoint(path, key="ckpt_path")
+    stored = stored_model_config(ckpt, path, "ckpt_path")
+    if not {"optimizer_states", "loops", "epoch"} <= set(ckpt):
+        raise CheckpointError(
+            path,
+            "ckpt_path",
+            "holds weights only, no training state to resume (a release, or not a Lightning checkpoint)",
+            "a run's checkpoints/last.ckpt; to start from these weights use init_ckpt=..., to test them "
+            "train=false",
+        )
+    check_checkpoint_data(stored, cfg.data, path)
+    return predictor_state(ckpt, path, "ckpt_path"), stored["_target_"]
 
 
 def check_robustness_config(cfg: DictConfig) -> None:
@@ -75,14 +104,7 @@ def check_robustness_config(cfg: DictConfig) -> None:
 def with_checkpoint_model(cfg: DictConfig, ckpt_path: str) -> DictConfig:
     """Test-only runs (train=false) rebuild the predictor from the checkpoint's stored model config, as
     eval.py does, so that `ckpt_path` of another model than the `model` group just works."""
-    if not Path(ckpt_path).is_file():
-        raise FileNotFoundError(f"ckpt_path={ckpt_path!r}: no such checkpoint file")
-    hparams = torch.load(ckpt_path, map_location="cpu", weights_only=False).get("hyper_parameters", {})
-    stored = hparams.get("model_config")
-    if stored is None:
-        raise ValueError(
-            f"ckpt_path={ckpt_path!r} stores no model_config: set model=... to the model it holds"
-        )
+    stored = stored_model_config(load_checkpoint(ckpt_path, key="ckpt_path"), ckpt_path, "ckpt_path")
     if stored == OmegaConf.to_container(cfg.model, resolve=True):
         return cfg
     check_checkpoint_data(stored, cfg.data, ckpt_path)
@@ -100,7 +122,9 @@ def build_trainer(cfg: DictConfig) -> L.Trainer:
     loggers = [instantiate(c) for c in (cfg.get("logger") or {}).values() if c is not None]
     if not loggers:  # nothing to monitor the learning rate into
         callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
-    return instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    # every checkpoint Lightning reads (resume, the best checkpoint's test) goes through the safe loader
+    plugins = [instantiate(p) for p in cfg.trainer.get("plugins") or []] + [SafeCheckpointIO()]
+    return instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False, plugins=plugins)
 
 
 def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
@@ -112,12 +136,17 @@ def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
     check_robustness_config(cfg)  # before fitting: a typo must not cost a whole training run
     if not cfg.train and cfg.get("ckpt_path"):
         cfg = with_checkpoint_model(cfg, cfg.ckpt_path)
+    resumed = resume_state(cfg, cfg.ckpt_path) if cfg.train and cfg.get("ckpt_path") else None
     datamodule = datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=cfg.get("seed") or 0)
     module = build_module(cfg, datamodule)
     if cfg.get("init_ckpt"):
-        init_weights(module, cfg.init_ckpt)
+        init_weights(module, cfg.init_ckpt, data_cfg=cfg.data)
     if not cfg.train and cfg.get("ckpt_path"):  # predictor weights only: Lightning and released checkpoints
         init_weights(module, cfg.ckpt_path, key="ckpt_path")
+    if resumed is not None:  # Lightning restores these weights in fit; a mismatch is named here instead
+        state, target = resumed
+        what = f"the configured model ({type(module.predictor).__name__}; the file holds {target})"
+        load_weights(module.predictor, state, cfg.ckpt_path, "ckpt_path", what=what)
     trainer = build_trainer(cfg)
     if trainer.world_size > 1:
         # parse (and cache) every split here, before `fit` starts the other DDP ranks, so that they read
@@ -128,14 +157,14 @@ def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
     if not cfg.train and cfg.get("ckpt_path") is None and module.predictor.trainable:
         log.warning("train=false without ckpt_path: testing an untrained %s", type(module.predictor).__name__)
     if cfg.train:
-        trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+        trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
         metrics.update(_scalars(trainer.callback_metrics))
         metrics.update(selected_val_metrics(trainer, module, datamodule))
     if cfg.get("test"):
         ckpt_path = None
         if cfg.train and trainer.checkpoint_callback is not None:
             ckpt_path = trainer.checkpoint_callback.best_model_path or None
-        trainer.test(module, datamodule=datamodule, ckpt_path=ckpt_path)
+        trainer.test(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
         metrics.update(_scalars(trainer.callback_metrics))
 
     objects = {"module": module, "trainer": trainer, "datamodule": datamodule}
@@ -165,7 +194,9 @@ def selected_val_metrics(
     if last is not None and float(last) == float(ckpt.best_model_score):
         return {}
     log.info("validating the selected checkpoint %s (%s)", ckpt.best_model_path, ckpt.monitor)
-    trainer.validate(module, datamodule=datamodule, ckpt_path=ckpt.best_model_path, verbose=False)
+    trainer.validate(
+        module, datamodule=datamodule, ckpt_path=ckpt.best_model_path, verbose=False, weights_only=True
+    )
     return {k: v for k, v in _scalars(trainer.callback_metrics).items() if k.startswith("val")}
 
 
@@ -268,7 +299,8 @@ class SweepSummary(Callback):
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="train")
 def main(cfg: DictConfig) -> float | None:
-    metrics, _ = train(cfg)
+    with exit_on_checkpoint_error():  # one line naming the file, no traceback
+        metrics, _ = train(cfg)
     key = cfg.get("optimized_metric")
     if key and key not in metrics:
         log.warning("optimized_metric=%s is not among the run's metrics %s", key, sorted(metrics))

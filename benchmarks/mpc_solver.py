@@ -29,6 +29,7 @@ from advdo.scenes import NoAttack
 from benchmarks.planning import planner_configs, select_scenes
 from data.datamodule import datamodule_from_config
 from eval import CONF, build_predictor
+from models.checkpoint import exit_on_checkpoint_error
 from planning.ego import select_ego
 from planning.planners import CURVATURE_SCALE, LatticeMPCPlanner, PlanningInput
 from planning.rollout import World
@@ -97,7 +98,8 @@ def main() -> None:
     torch.manual_seed(cfg.seed)
     (node,) = planner_configs(cfg).values()
     planner = instantiate(node)
-    predictor = build_predictor(cfg).eval()
+    with exit_on_checkpoint_error():
+        predictor = build_predictor(cfg).eval()
     h, lp = int(cfg.data.hist_len), int(cfg.num_frames)
     with open_dict(cfg):
         cfg.data.hist_len = h + lp - 1

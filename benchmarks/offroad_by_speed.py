@@ -23,6 +23,7 @@ from hydra import compose, initialize_config_dir
 from benchmarks.report import emit_json
 from data.batch import SceneBatch
 from data.datamodule import datamodule_from_config
+from models.checkpoint import exit_on_checkpoint_error
 from models.constant_velocity import ConstantVelocity
 from trainers.metrics import per_agent_offroad
 from trainers.module import load_predictor
@@ -92,7 +93,8 @@ def main() -> None:
         cfg = compose(config_name="train", overrides=[f"data={args.data}", f"data.test_split={args.split}"])
     if not cfg.data.has_maps:
         raise ValueError(f"data={args.data} has no maps: off-road rates need data.has_maps=true")
-    predictor, _ = load_predictor(args.ckpt)
+    with exit_on_checkpoint_error():
+        predictor, _ = load_predictor(args.ckpt, key="ckpt")
     predictor.eval()
     k = cfg.data.num_samples
     predictors = {"model": predictor, "constant_velocity": ConstantVelocity(cfg.data.fut_len, k)}

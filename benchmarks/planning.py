@@ -58,6 +58,7 @@ from data.datamodule import datamodule_from_config  # noqa: E402
 from data.scenes import SceneDataset  # noqa: E402
 from data.tables import read_table  # noqa: E402
 from eval import CONF, attack_configs, build_predictor, tensorboard_logger  # noqa: E402
+from models.checkpoint import exit_on_checkpoint_error  # noqa: E402
 from planning.ego import ego_candidates, select_ego  # noqa: E402
 from planning.geometry import CAR_SIZE, box_corners  # noqa: E402
 from planning.rollout import COLLISION_TYPES, Rollout, World, events, simulate  # noqa: E402
@@ -599,7 +600,8 @@ def markdown(result: dict, planners: list[str], loop_names: list[str], plan_rows
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="planning")
 def main(cfg: DictConfig) -> None:
-    evaluate(cfg)
+    with exit_on_checkpoint_error():  # one line naming the file, no traceback
+        evaluate(cfg)
 
 
 if __name__ == "__main__":

@@ -28,11 +28,11 @@ import logging
 from pathlib import Path
 
 import numpy as np
-import torch
 from omegaconf import DictConfig, OmegaConf
 from scipy import stats as scipy_stats
 
 from data.datamodule import datamodule_from_config
+from models.checkpoint import exit_on_checkpoint_error, load_checkpoint
 from trainers.module import load_predictor
 from trainers.regimes import build_attacks, with_steps
 from trainers.robustness import evaluate_attacks
@@ -56,8 +56,8 @@ def best_checkpoint(job: Path) -> Path:
     last = job / "checkpoints" / "last.ckpt"
     if not last.is_file():
         raise FileNotFoundError(f"{job}: no checkpoints/last.ckpt (was the job run with callbacks=none?)")
-    state = torch.load(last, map_location="cpu", weights_only=False)
-    for key, value in state.get("callbacks", {}).items():
+    state = load_checkpoint(last, key=f"multirun job {job.name}")
+    for key, value in (state.get("callbacks") or {}).items():
         monitored = key.startswith("ModelCheckpoint") and value.get("monitor")  # not last.ckpt's own
         best = value.get("best_model_path") if monitored else None
         if best and Path(best).is_file():
@@ -90,7 +90,7 @@ def evaluate_job(
     `subset_attacks` (the costly adaptive evaluation) on the first `subset_batches` batches only."""
     cfg = job_config(job)
     ckpt = best_checkpoint(job)
-    predictor, _ = load_predictor(ckpt)
+    predictor, _ = load_predictor(ckpt, key=f"multirun job {job.name}")
     datamodule = datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=cfg.get("seed") or 0)
     built = build_attacks(attacks, datamodule, cfg.data, cfg.paths.cache_dir, key="--attacks")
     built = {n: with_steps(a, steps, "--steps") if hasattr(a, "steps") else a for n, a in built.items()}
@@ -246,12 +246,18 @@ def main() -> None:
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO)
 
-    jobs = [
-        evaluate_job(
-            job, args.attacks, args.steps, args.max_batches, tuple(args.subset_attacks), args.subset_batches
-        )
-        for job in job_dirs(args.multirun)
-    ]
+    with exit_on_checkpoint_error():  # one line naming the file, no traceback
+        jobs = [
+            evaluate_job(
+                job,
+                args.attacks,
+                args.steps,
+                args.max_batches,
+                tuple(args.subset_attacks),
+                args.subset_batches,
+            )
+            for job in job_dirs(args.multirun)
+        ]
     out = args.out or args.multirun
     out.mkdir(parents=True, exist_ok=True)
     text = (

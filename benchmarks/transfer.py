@@ -41,6 +41,7 @@ from torch import nn
 from advdo.scenes import AttackResult
 from data.batch import SceneBatch
 from eval import CONF, attack_configs, build_predictor, dataset_bounds, scored_loader
+from models.checkpoint import exit_on_checkpoint_error, load_checkpoint
 from trainers.robustness import evaluate_attacks
 
 log = logging.getLogger(__name__)
@@ -83,6 +84,8 @@ def transfer(cfg: DictConfig, ckpts: list[str], attack_name: str, sources: list[
     of the checkpoints, default all) limits the rows, for splitting the work over processes (`merge`)."""
     if len(set(ckpts)) != len(ckpts):
         raise ValueError(f"--ckpts: duplicate checkpoints in {ckpts}")
+    for ckpt in ckpts:  # a bad file fails now, not after the dataset bounds (each is loaded again below)
+        load_checkpoint(ckpt, key="--ckpts")
     with open_dict(cfg):
         cfg.attacks = [attack_name]
         cfg.attack = None
@@ -97,7 +100,7 @@ def transfer(cfg: DictConfig, ckpts: list[str], attack_name: str, sources: list[
     for name, ckpt in zip(names, ckpts, strict=True):
         with open_dict(cfg):
             cfg.ckpt_path = ckpt
-        models[name] = build_predictor(cfg)
+        models[name] = build_predictor(cfg, key="--ckpts")
     k, seed = cfg.data.num_samples, cfg.get("seed") or 0
     cells: dict[str, dict[str, dict]] = {}
     seconds: dict[str, float] = {}
@@ -246,7 +249,8 @@ def main() -> None:
         with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
             cfg = compose(config_name="eval", overrides=args.overrides)
         start = time.perf_counter()
-        result = transfer(cfg, args.ckpts, args.attack, args.sources)
+        with exit_on_checkpoint_error():  # one line naming the file, no traceback
+            result = transfer(cfg, args.ckpts, args.attack, args.sources)
         result["seconds"] = time.perf_counter() - start
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "transfer.json").write_text(json.dumps(result, indent=2))

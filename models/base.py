@@ -11,6 +11,7 @@ import torch
 from torch import Tensor, nn
 
 from data.batch import SceneBatch
+from models.checkpoint import check_model_config, load_checkpoint, predictor_state
 
 
 @dataclass(frozen=True)
@@ -127,14 +128,14 @@ def observed_velocity(batch: SceneBatch) -> Tensor:
 
 
 def load_predictor_state(path: str, key: str = "model.predictor_ckpt") -> dict[str, Tensor]:
-    """The `predictor.<name>` entries of a Lightning checkpoint, prefix stripped; `key` names the config key
-    in errors."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    state = ckpt.get("state_dict", ckpt)
-    out = {k[len("predictor.") :]: v for k, v in state.items() if k.startswith("predictor.")}
-    if not out:
-        raise ValueError(f"{key}={path!r} holds no 'predictor.*' weights (a TrajectoryModule checkpoint?)")
-    return out
+    """The `predictor.<name>` entries of a Lightning checkpoint, prefix stripped, loaded safely
+    (`models.checkpoint`; a stored model config, if any, must be a predictor's); `key` names the config key
+    in errors (CheckpointError)."""
+    ckpt = load_checkpoint(path, key=key)
+    hparams = ckpt.get("hyper_parameters")
+    if isinstance(hparams, dict) and hparams.get("model_config") is not None:
+        check_model_config(hparams["model_config"], path, key)
+    return predictor_state(ckpt, path, key)
 
 
 def check_predictor(predictor: nn.Module, batch: SceneBatch | None = None, **options) -> list[str]:

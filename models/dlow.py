@@ -25,18 +25,20 @@ from models.agentformer import (
     scene_average,
 )
 from models.base import Prediction, Predictor, load_predictor_state
+from models.checkpoint import CheckpointError, load_checkpoint, load_weights, stored_model_config
+
+STAGE1 = "a stage-1 AgentFormer checkpoint (python train.py experiment=agentformer_nuscenes ...)"
 
 
-def stage1_architecture(path: str) -> dict[str, Any]:
-    """AgentFormer constructor kwargs stored in a stage-1 TrajectoryModule checkpoint (`model_config`)."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    config = dict(ckpt.get("hyper_parameters", {}).get("model_config") or {})
+def stage1_architecture(path: str, key: str = "model.predictor_ckpt") -> dict[str, Any]:
+    """AgentFormer constructor kwargs stored in a stage-1 TrajectoryModule checkpoint (`model_config`),
+    loaded safely (`models.checkpoint`)."""
+    ckpt = load_checkpoint(path, key=key, expected=STAGE1)
+    hint = "give its architecture as model.predictor"
+    config = stored_model_config(ckpt, path, key, hint=hint)
     target = config.pop("_target_", "")
     if not target.endswith("agentformer.AgentFormer"):
-        raise ValueError(
-            f"model.predictor_ckpt={path!r} is not a stage-1 AgentFormer checkpoint (model {target or '?'}); "
-            "give its architecture as model.predictor"
-        )
+        raise CheckpointError(path, key, f"holds a {target} model; {hint}", STAGE1)
     return config
 
 
@@ -63,17 +65,27 @@ class AgentFormerDLow(Predictor):
                     "stage-1 architecture as model.predictor"
                 )
             predictor = stage1_architecture(predictor_ckpt)
-        self.predictor = AgentFormer(**dict(predictor))
+            try:
+                self.predictor = AgentFormer(**dict(predictor))
+            except TypeError as err:
+                raise CheckpointError(
+                    predictor_ckpt,
+                    "model.predictor_ckpt",
+                    f"its model config does not fit AgentFormer ({err})",
+                    STAGE1,
+                ) from None
+        else:
+            self.predictor = AgentFormer(**dict(predictor))
         # True once stage-1 weights are in: from predictor_ckpt here, or restored with a DLow checkpoint.
         self.register_buffer("predictor_loaded", torch.tensor(False))
         if predictor_ckpt is not None:
-            try:
-                self.predictor.load_state_dict(load_predictor_state(predictor_ckpt))
-            except RuntimeError as err:
-                raise ValueError(
-                    f"model.predictor_ckpt={predictor_ckpt!r} does not match the architecture in "
-                    "model.predictor"
-                ) from err
+            load_weights(
+                self.predictor,
+                load_predictor_state(predictor_ckpt),
+                predictor_ckpt,
+                "model.predictor_ckpt",
+                what="the stage-1 architecture (model.predictor)",
+            )
             self.predictor_loaded.fill_(True)
         self.predictor.requires_grad_(False)
         self.predictor.eval()

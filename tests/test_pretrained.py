@@ -1,7 +1,9 @@
-"""The released predictors in pretrained/: each loads with `load_predictor`, is small, says how it was made,
-and (real data) predicts its data better than constant velocity, as a trained model must: nuScenes val for
-the nuScenes releases, the held-out test scene of its fold for the ETH/UCY ones."""
+"""The released predictors in pretrained/: each loads with `load_predictor`, is small, says how it was made
+(command, notes, metrics, commit), matches its sha256 in SHA256SUMS, and (real data) predicts its data
+better than constant velocity, as a trained model must: nuScenes val for the nuScenes releases, the
+held-out test scene of its fold for the ETH/UCY ones."""
 
+import re
 from pathlib import Path
 
 import pytest
@@ -9,10 +11,19 @@ import torch
 
 from data.datamodule import load_split
 from data.eth_ucy import EthUcySource
+from models.checkpoint import CheckpointError, load_checkpoint
 from models.constant_velocity import ConstantVelocity
 from trainers.metrics import TrajectoryMetrics
 from trainers.module import load_predictor
-from trainers.release import RELEASE_FORMAT, portable_model_config, release
+from trainers.release import (
+    RELEASE_FORMAT,
+    SUMS,
+    code_commit,
+    portable_model_config,
+    read_sums,
+    release,
+    sha256,
+)
 
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
 RELEASES = {
@@ -37,9 +48,13 @@ def test_every_release_is_there_small_and_documented():
     for name, target in ALL_RELEASES.items():
         path = PRETRAINED / f"{name}.ckpt"
         assert path.stat().st_size < 8e6
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        assert ckpt["release"]["format"] == RELEASE_FORMAT
-        assert "python train.py" in ckpt["release"]["command"]
+        ckpt = load_checkpoint(path)  # weights_only=True: tensors and plain data only
+        meta = ckpt["release"]
+        assert meta["format"] == RELEASE_FORMAT
+        assert "python train.py" in meta["command"]
+        assert isinstance(meta["notes"], str) and "best: epoch" in meta["notes"]
+        assert any(k.startswith("val/minADE_") for k in meta["metrics"])
+        assert re.fullmatch(r"[0-9a-f]{40}", meta["commit"])
         assert ckpt["hyper_parameters"]["model_config"]["_target_"] == target
         assert not ckpt["hyper_parameters"]["model_config"].get("predictor_ckpt")  # no file of a run dir
         assert name in readme
@@ -59,8 +74,38 @@ def test_release_of_a_dlow_checkpoint_needs_no_stage1_file(tmp_path):
     torch.save(
         {"state_dict": {"predictor.w": torch.ones(2, dtype=torch.float64)}, "hyper_parameters": {}}, ckpt
     )
-    with pytest.raises(ValueError, match="model_config"):
+    with pytest.raises(CheckpointError, match="model_config"):
         release(ckpt, tmp_path / "out.ckpt", "python train.py", {})
+
+
+def test_every_release_matches_its_sha256():
+    """A silently replaced release fails: every file is in SHA256SUMS (and pretrained/README.md's table)
+    with its hash."""
+    sums = read_sums(PRETRAINED / SUMS)
+    files = sorted(p.name for p in PRETRAINED.glob("*.ckpt"))
+    assert sorted(sums) == files
+    readme = (PRETRAINED / "README.md").read_text()
+    for name in files:
+        assert sha256(PRETRAINED / name) == sums[name], f"{name} does not match its sha256 in {SUMS}"
+        assert f"`{sums[name]}`" in readme, f"pretrained/README.md does not list the sha256 of {name}"
+
+
+def test_release_records_notes_metrics_commit_and_its_hash(tmp_path):
+    config = {"_target_": "models.constant_velocity.ConstantVelocity", "fut_len": 12, "num_samples": 5}
+    ckpt = tmp_path / "run.ckpt"
+    weights = {"predictor.w": torch.ones(2, dtype=torch.float64), "predictor.n": torch.tensor(3)}
+    torch.save({"state_dict": weights, "hyper_parameters": {"model_config": config}, "epoch": 4}, ckpt)
+    out = release(
+        ckpt, tmp_path / "rel" / "x.ckpt", "python train.py", {"val/minADE_5": 2.5}, "stopped early"
+    )
+    meta = load_checkpoint(out)["release"]
+    assert (meta["notes"], meta["metrics"], meta["epoch"]) == ("stopped early", {"val/minADE_5": 2.5}, 4)
+    head, _ = code_commit()  # None outside a git checkout
+    assert meta["commit"] == head and isinstance(meta["dirty"], bool)
+    assert head is None or re.fullmatch(r"[0-9a-f]{40}", head)
+    state = load_checkpoint(out)["state_dict"]
+    assert state["predictor.w"].dtype == torch.float32 and state["predictor.n"].dtype == torch.int64
+    assert read_sums(out.parent / SUMS) == {"x.ckpt": sha256(out)}
 
 
 def release_vs_constant_velocity(name: str, batches: list, k: int) -> dict[str, float]:

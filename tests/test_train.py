@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from benchmarks.table_c import best_checkpoint
+from models.checkpoint import load_checkpoint
 from tests.helpers import CONF, compose_config
 from train import train
 
@@ -95,7 +96,7 @@ def test_resume_from_last_checkpoint_continues_training(tmp_path):
     _, objs = train(resumed)
     assert objs["trainer"].current_epoch == 2
     assert objs["trainer"].global_step == 2 * steps_after_first
-    state = torch.load(last, weights_only=False)
+    state = load_checkpoint(last)
     assert state["epoch"] == 0
 
 
@@ -106,7 +107,7 @@ def test_last_checkpoint_is_written_every_epoch_not_only_when_val_improves(tmp_p
     _, objs = train(compose_config("train", common, output_dir=tmp_path))
     checkpoints = tmp_path / "checkpoints"
     assert objs["trainer"].checkpoint_callback.best_model_path == str(checkpoints / "epoch_000.ckpt")
-    state = torch.load(checkpoints / "last.ckpt", weights_only=False)
+    state = load_checkpoint(checkpoints / "last.ckpt")
     assert (state["epoch"], state["global_step"]) == (2, objs["trainer"].global_step)
     assert best_checkpoint(tmp_path) == checkpoints / "epoch_000.ckpt"  # Table C still finds the best
 

@@ -21,8 +21,8 @@ from typing import Any
 
 import lightning as L
 import torch
-from hydra.utils import instantiate
 from lightning.pytorch.loggers import TensorBoardLogger
+from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities.seed import isolate_rng
 from torch import Tensor, nn
 from torchmetrics import MeanMetric
@@ -31,6 +31,14 @@ from advdo.bounds import PhysicalBounds, physical_violated
 from advdo.scenes import AttackResult
 from data.batch import SceneBatch
 from models.base import Predictor
+from models.checkpoint import (
+    CheckpointError,
+    instantiate_predictor,
+    load_checkpoint,
+    load_weights,
+    predictor_state,
+    stored_model_config,
+)
 from trainers.metrics import TrajectoryMetrics
 from trainers.plotting import plot_scenes
 from trainers.regimes import EVAL, EVAL_CLEAN, NOISE, ROTATE, Benign, Regime, derive_seed
@@ -264,26 +272,37 @@ def adversary_violations(batch: SceneBatch, result: AttackResult) -> tuple[Tenso
     )
 
 
-def check_checkpoint_data(model_config: dict, data_cfg, ckpt_path: str | Path) -> None:
-    """A checkpoint's model must have been trained with the configured history / future lengths."""
-    for key in ("hist_len", "fut_len"):
-        if key in model_config and model_config[key] != data_cfg[key]:
-            raise ValueError(
-                f"checkpoint {ckpt_path} was trained with {key}={model_config[key]}, "
-                f"but data.{key}={data_cfg[key]}"
+def check_checkpoint_data(
+    model_config: dict, data_cfg, ckpt_path: str | Path, key: str = "ckpt_path"
+) -> None:
+    """A checkpoint's model must have been trained with the configured history / future lengths
+    (CheckpointError naming the file and `key`)."""
+    for name in ("hist_len", "fut_len"):
+        if name in model_config and model_config[name] != data_cfg[name]:
+            raise CheckpointError(
+                ckpt_path,
+                key,
+                f"was trained with {name}={model_config[name]}, but data.{name}={data_cfg[name]}",
+                f"a checkpoint of the configured data (or data.{name}={model_config[name]})",
             )
 
 
-def load_predictor(ckpt_path: str | Path, map_location: str = "cpu") -> tuple[Predictor, dict]:
-    """Rebuild the predictor stored in a TrajectoryModule checkpoint (its config is in the hparams)."""
-    ckpt = torch.load(ckpt_path, map_location=map_location, weights_only=False)
-    hparams = ckpt.get("hyper_parameters", {})
-    model_config = hparams.get("model_config")
-    if model_config is None:
-        raise ValueError(
-            f"checkpoint {ckpt_path} stores no model_config; pass model=... to rebuild the model"
-        )
-    predictor = instantiate(model_config)
-    state = {k[len("predictor.") :]: v for k, v in ckpt["state_dict"].items() if k.startswith("predictor.")}
-    predictor.load_state_dict(state)
-    return predictor, hparams
+def load_predictor(
+    ckpt_path: str | Path, map_location: str = "cpu", key: str = "ckpt_path"
+) -> tuple[Predictor, dict]:
+    """Rebuild the predictor stored in a TrajectoryModule checkpoint (its config is in the hparams), loaded
+    safely by `models.checkpoint`; CheckpointError naming the file and `key` when it cannot be."""
+    ckpt = load_checkpoint(ckpt_path, key=key, map_location=map_location)
+    model_config = stored_model_config(ckpt, ckpt_path, key, hint="pass model=... to rebuild the model")
+    state = predictor_state(ckpt, ckpt_path, key)
+    predictor = instantiate_predictor(model_config)
+    load_weights(predictor, state, ckpt_path, key, what=f"its own model config ({model_config['_target_']})")
+    return predictor, ckpt.get("hyper_parameters", {})
+
+
+class SafeCheckpointIO(TorchCheckpointIO):
+    """Lightning's checkpoint reads (resume with `fit(ckpt_path=...)`, `test` / `validate` of the best
+    checkpoint) through `models.checkpoint.load_checkpoint`: weights_only=True whatever Lightning asks."""
+
+    def load_checkpoint(self, path, map_location="cpu", weights_only=None) -> dict[str, Any]:
+        return load_checkpoint(path, key="ckpt_path", map_location=map_location)
