@@ -17,7 +17,11 @@ Per metric m (minADE_K, minFDE_K, MR_K, ORR_K):
 - `increase[m][i][j]` = m of target j on source i's adversarial histories / m of target j on the clean
   histories - 1 (the relative error increase; the diagonal is `eval.py`'s `<m>_change`);
 - `transfer_rate[m][i][j]` = increase[m][i][j] / increase[m][i][i]: the success degree on the target over
-  that of the white-box attack on the source (the appendix's definition; the diagonal is 1).
+  that of the white-box attack on the source (the appendix's definition; the diagonal is 1);
+- `transfer_rate_ci[m][i][j]` / `increase_ci[m][i][j]`: 95 % bootstrap CIs over nuScenes scenes
+  (`trainers.bootstrap`; the four means of a rate, attacked and clean on target and source, share the
+  replicate weights, so it is a paired interval).
+The violation rate uses `eval.bounds`, as `eval.py` does.
 Writes transfer.json (every cell's full metrics too), transfer.md and one heatmap per metric
 (transfer_<metric>.png: rows source, columns target, cells the transfer rate, the increase in brackets).
 """
@@ -32,16 +36,19 @@ import time
 from pathlib import Path
 
 import matplotlib.pyplot as plt
+import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 from torch import nn
 
+from advdo.bounds import PhysicalBounds
 from advdo.scenes import AttackResult
 from data.batch import SceneBatch
 from eval import CONF, attack_configs, build_predictor, dataset_bounds, scored_loader
 from models.checkpoint import exit_on_checkpoint_error, load_checkpoint
+from trainers.bootstrap import bootstrap
 from trainers.robustness import evaluate_attacks
 
 log = logging.getLogger(__name__)
@@ -103,12 +110,14 @@ def transfer(cfg: DictConfig, ckpts: list[str], attack_name: str, sources: list[
         models[name] = build_predictor(cfg, key="--ckpts")
     k, seed = cfg.data.num_samples, cfg.get("seed") or 0
     cells: dict[str, dict[str, dict]] = {}
+    records: dict[str, dict[str, dict]] = {}
     seconds: dict[str, float] = {}
     for source in rows:
         attack = CachedTransfer(models[source], instantiate(node))
-        cells[source] = {}
+        cells[source], records[source] = {}, {}
         for target in [source, *[n for n in names if n != source]]:  # white-box first: it fills the cache
             log.info("transfer %s -> %s", source, target)
+            rows_of: dict[str, dict] = {}
             out = evaluate_attacks(
                 models[target],
                 scored_loader(cfg),
@@ -117,17 +126,61 @@ def transfer(cfg: DictConfig, ckpts: list[str], attack_name: str, sources: list[
                 max_batches=cfg.eval.max_batches,
                 progress=cfg.eval.progress,
                 seed=seed,
+                bounds=PhysicalBounds(**cfg.eval.bounds),  # as eval.py: the same violation rate
                 realism=cfg.eval.realism,
+                records=rows_of,
             )
             cells[source][target] = out[attack_name]
+            records[source][target] = rows_of.get(attack_name, {})
         seconds[source] = attack.seconds
         attack.cache.clear()
-    return summarise(attack_name, dict(zip(names, ckpts, strict=True)), cells, seconds, k)
+    return summarise(attack_name, dict(zip(names, ckpts, strict=True)), cells, seconds, k, records)
 
 
-def summarise(attack: str, models: dict, cells: dict, seconds: dict, k: int) -> dict:
-    """increase / transfer_rate matrices (rows: the sources in `cells`) from the cells' metrics."""
-    increase, rate = {}, {}
+def rate_intervals(records: dict, key: str, seed: int = 0) -> tuple[dict, dict]:
+    """Bootstrap CIs over scenes of increase[i][j] and transfer_rate[i][j] for metric `key` (per-scene
+    records of every cell, `evaluate_attacks(records=...)`), paired: one set of replicate weights for
+    the attacked and clean means of target and source."""
+    inc_ci: dict[str, dict] = {}
+    rate_ci: dict[str, dict] = {}
+    for s, row in records.items():
+        inc_ci[s], rate_ci[s] = {}, {}
+        white = row.get(s)
+        for t, rec in row.items():
+            if not rec or not white or key not in rec or rec.get("scene") != white.get("scene"):
+                continue
+
+            def part(r: dict, field: str) -> dict:
+                return {"scene": r["scene"], "agents": r["agents"], "x": r[field]}
+
+            parts = [
+                part(rec, key),
+                part(rec, f"benign/{key}"),
+                part(white, key),
+                part(white, f"benign/{key}"),
+            ]
+
+            def increase(a, c, *_):
+                return a / np.where(c > 0, c, np.nan) - 1
+
+            def rate(a, c, aw, cw):
+                white_inc = aw / np.where(cw > 0, cw, np.nan) - 1
+                return (a / np.where(c > 0, c, np.nan) - 1) / np.where(
+                    np.abs(white_inc) > 1e-12, white_inc, np.nan
+                )
+
+            keep = ("value", "lo", "hi", "scenes")
+            inc_ci[s][t] = {k: v for k, v in bootstrap(parts, increase, "x", seed=seed).items() if k in keep}
+            rate_ci[s][t] = {k: v for k, v in bootstrap(parts, rate, "x", seed=seed).items() if k in keep}
+    return inc_ci, rate_ci
+
+
+def summarise(
+    attack: str, models: dict, cells: dict, seconds: dict, k: int, records: dict | None = None
+) -> dict:
+    """increase / transfer_rate matrices (rows: the sources in `cells`) from the cells' metrics, with
+    their bootstrap CIs where the cells' per-scene `records` are given."""
+    increase, rate, increase_ci, rate_ci = {}, {}, {}, {}
     for metric in METRICS:
         key = f"{metric}_{k}"
         if not all(key in c for row in cells.values() for c in row.values()):
@@ -137,14 +190,19 @@ def summarise(attack: str, models: dict, cells: dict, seconds: dict, k: int) -> 
         }
         increase[key] = inc
         rate[key] = {s: {t: _ratio(inc[s][t], inc[s][s]) for t in row} for s, row in inc.items()}
+        if records:
+            increase_ci[key], rate_ci[key] = rate_intervals(records, key)
     return {
         "attack": attack,
         "models": models,
         "num_samples": k,
         "increase": increase,
         "transfer_rate": rate,
+        "increase_ci": increase_ci,
+        "transfer_rate_ci": rate_ci,
         "attack_seconds": seconds,
         "cells": cells,
+        "records": records or {},
     }
 
 
@@ -154,9 +212,10 @@ def merge(parts: list[dict]) -> dict:
     if any(p["attack"] != first["attack"] or p["models"] != first["models"] for p in parts):
         raise ValueError("transfer results to merge must have the same attack and --ckpts")
     cells = {s: row for p in parts for s, row in p["cells"].items()}
+    records = {s: row for p in parts for s, row in p.get("records", {}).items()}
     seconds = {s: v for p in parts for s, v in p["attack_seconds"].items()}
     ordered = {s: cells[s] for s in first["models"] if s in cells}
-    return summarise(first["attack"], first["models"], ordered, seconds, first["num_samples"])
+    return summarise(first["attack"], first["models"], ordered, seconds, first["num_samples"], records)
 
 
 def unique_names(paths: list[str]) -> list[str]:
@@ -180,14 +239,20 @@ def markdown(result: dict) -> str:
     lines = [
         f"# Transfer of {result['attack']} (rows: source, columns: target)",
         "",
-        "Cells: transfer rate (increase on the target / white-box increase on the source); in brackets the "
-        "relative error increase on the target.",
+        "Cells: transfer rate (increase on the target / white-box increase on the source) [95 % bootstrap "
+        "CI over scenes, paired]; in brackets the relative error increase on the target.",
     ]
     for key, rates in result["transfer_rate"].items():
         lines += ["", f"## {key}", "", "| source \\ target | " + " | ".join(names) + " |"]
         lines.append("|---|" + "---:|" * len(names))
         for s in sources:
-            row = [f"{rates[s][t]:.2f} ({100 * result['increase'][key][s][t]:+.1f} %)" for t in names]
+            cis = result.get("transfer_rate_ci", {}).get(key, {}).get(s, {})
+            row = [
+                f"{rates[s][t]:.2f}"
+                + (f" [{cis[t]['lo']:.2f}, {cis[t]['hi']:.2f}]" if t in cis else "")
+                + f" ({100 * result['increase'][key][s][t]:+.1f} %)"
+                for t in names
+            ]
             lines.append(f"| {s} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 

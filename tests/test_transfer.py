@@ -55,7 +55,10 @@ def eval_cfg(tmp_path, *extra):
 @pytest.mark.slow
 def test_diagonal_equals_white_box_eval(checkpoints, tmp_path):
     ckpts, _ = checkpoints
-    cfg = eval_cfg(tmp_path, "+attack_overrides.opt_init.steps=3")
+    # tight hard bounds: the violation rate depends on them, so a transfer run that ignored eval.bounds
+    # (eval.py passes them) would differ from eval.py on VR
+    tight = ["+eval.bounds.curvature_max=0.02", "+eval.bounds.acc_max=0.5", "+eval.bounds.acc_min=-0.5"]
+    cfg = eval_cfg(tmp_path, "+attack_overrides.opt_init.steps=3", *tight)
     result = transfer(cfg, ckpts, "opt_init")
     names = list(result["models"])
     for name, ckpt in zip(names, ckpts, strict=True):
@@ -65,25 +68,71 @@ def test_diagonal_equals_white_box_eval(checkpoints, tmp_path):
                 f"ckpt_path={ckpt}",
                 "attacks=[opt_init]",
                 "+attack_overrides.opt_init.steps=3",
+                *tight,
             )
         )
         cell = result["cells"][name][name]
-        for key in ("minADE_5", "minFDE_5", "MR_5", "minADE_5_change", "attacked"):
+        for key in ("minADE_5", "minFDE_5", "MR_5", "minADE_5_change", "attacked", "VR", "VR_curvature"):
             assert cell[key] == pytest.approx(white["opt_init"][key], rel=1e-6), key
         assert result["increase"]["minADE_5"][name][name] == pytest.approx(
             white["opt_init"]["minADE_5_change"], rel=1e-6
         )
         assert result["transfer_rate"]["minADE_5"][name][name] == pytest.approx(1.0)
     a, b = names
-    rate = result["transfer_rate"]["minADE_5"][a][b]
-    assert rate == pytest.approx(result["increase"]["minADE_5"][a][b] / result["increase"]["minADE_5"][a][a])
+    # cell (a, b) recomputed without the benchmark: a's adversarial histories, b's predictions, minADE by
+    # hand over the attacked scenes' scored agents
+    expected = independent_increase(cfg, ckpts[0], ckpts[1])
+    assert result["increase"]["minADE_5"][a][b] == pytest.approx(expected, rel=1e-5)
     assert result["cells"][a][b]["attacked"] == result["cells"][a][a]["attacked"]  # same scenes and agents
-    assert result["increase"]["minADE_5"][a][b] != pytest.approx(result["increase"]["minADE_5"][b][b])
+    for kind in ("increase_ci", "transfer_rate_ci"):  # paired scene-bootstrap CIs around every cell
+        for s in names:
+            for t in names:
+                ci = result[kind]["minADE_5"][s][t]
+                value = result[kind.removesuffix("_ci")]["minADE_5"][s][t]
+                assert (
+                    ci["lo"] <= value + 1e-9
+                    and value <= ci["hi"] + 1e-9
+                    and ci["value"] == pytest.approx(value, rel=1e-3, abs=1e-6)
+                )
+    diagonal = result["transfer_rate_ci"]["minADE_5"][a][a]
+    assert diagonal["lo"] == pytest.approx(1.0) and diagonal["hi"] == pytest.approx(1.0)
     text = markdown(result)
     assert "## minADE_5" in text and f"| {a} | 1.00" in text
     paths = heatmaps(result, tmp_path)
     assert [p.name for p in paths] == [f"transfer_{k}.png" for k in result["transfer_rate"]]
     json.dumps(result)  # serialisable
+
+
+def independent_increase(cfg, source_ckpt: str, target_ckpt: str) -> float:
+    """minADE_5 of the target on the source's adversarial histories over its clean minADE_5, minus 1, by
+    hand: the attack as eval.py configures it, the target's predictions seeded per batch as
+    evaluate_attacks draws them, per-agent errors summed over the attacked scenes' scored agents."""
+    from hydra.utils import instantiate
+    from omegaconf import open_dict
+
+    from eval import attack_configs, scored_loader
+    from trainers.metrics import per_agent_errors
+    from trainers.module import load_predictor
+    from trainers.robustness import _predict
+
+    with open_dict(cfg):
+        cfg.attacks = ["opt_init"]
+        cfg.attack = None
+    (node,) = attack_configs(cfg).values()
+    source, _ = load_predictor(source_ckpt)
+    target, _ = load_predictor(target_ckpt)
+    source.eval()
+    target.eval()
+    attack = instantiate(node)
+    seed = cfg.get("seed") or 0
+    sums = torch.zeros(2, dtype=torch.float64)
+    for i, batch in enumerate(scored_loader(cfg)):
+        result = attack(source, batch)
+        scored = (batch.pred_mask & result.attacked[:, None]).to(torch.float64)
+        for j, inputs in enumerate((result.batch, batch)):
+            errors = per_agent_errors(_predict(target, inputs, 5, seed + i), batch)["minADE"]
+            sums[j] += (errors.to(torch.float64) * scored).sum()
+    return float(sums[0] / sums[1] - 1)
 
 
 def test_cached_transfer_attacks_the_source_once_per_batch(checkpoints):
