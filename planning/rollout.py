@@ -21,8 +21,9 @@ stopped track (the agent's), active rear (the agent's centre behind the ego's re
 (the ego's front edge touches the agent's box), else active lateral; the ego is at fault for stopped-
 track and front collisions, and for lateral ones when its footprint is on a lane or road divider or
 off the drivable area (nuPlan: in several lanes or off the drivable area; without a raster: more than
-1 m off the route). Off-road: a corner of the ego's footprint off the drivable raster at any step of
-dt / `substeps` (nuPlan's drivable-area compliance: the footprint's corners at every simulation step).
+1 m off the route). Off-road: a corner of the ego's footprint 0.3 m or more from the drivable raster at
+any step of dt / `substeps` (nuPlan's drivable-area compliance: the footprint's corners at every
+simulation step, with its 0.3 m `max_violation_threshold`).
 Hard braking is a deceleration below -4 m/s^2 between two steps.
 """
 
@@ -48,6 +49,7 @@ LATERAL_OFF_ROUTE = 1.0  # m from the route beyond which a lateral collision is 
 STOPPED_EGO, STOPPED_TRACK, ACTIVE_FRONT, ACTIVE_REAR, ACTIVE_LATERAL = range(5)
 COLLISION_TYPES = ("stopped_ego", "stopped_track", "active_front", "active_rear", "active_lateral")
 BLEND_FRAMES = 4  # frames over which an attacked agent's end offset fades out of its recorded future
+OFFROAD_TOLERANCE = 0.3  # m: nuPlan's max_violation_threshold, a corner this far from drivable is off road
 
 Planner = Callable[[PlanningInput], Tensor]
 
@@ -275,7 +277,7 @@ def events(world: World, rollout: Rollout, substeps: int = 5) -> dict[str, Tenso
     nan = torch.full_like(time, float("nan"))
     ego_corners = box_corners(ego_pos[:, 0], ego_head[:, 0], ego_size[:, 0])  # [B, J', 4, 2]
     if world.batch.maps is not None:
-        off = (~world.batch.maps.is_drivable(ego_corners)).any(-1)  # [B, J']
+        off = far_from_drivable(world.batch.maps, ego_corners).any(-1)  # [B, J']
         off[:, 0] = False  # the start state is given, not driven
     else:
         off = torch.zeros_like(ego_speed, dtype=torch.bool)
@@ -298,6 +300,19 @@ def events(world: World, rollout: Rollout, substeps: int = 5) -> dict[str, Tenso
         "hard_brake": (acc < HARD_BRAKE).any(1),
         "min_acc": acc.amin(1),
     }
+
+
+def far_from_drivable(maps, points: Tensor, tolerance: float = OFFROAD_TOLERANCE) -> Tensor:
+    """Bool [B, ...]: no drivable pixel within `tolerance` of each point [B, ..., 2] (nuPlan's
+    drivable-area compliance: a corner off the drivable area by at least max_violation_threshold),
+    probed at the point and on rings of tolerance / 2 and tolerance in 8 directions."""
+    angle = torch.arange(8, device=points.device, dtype=points.dtype) * (torch.pi / 4)
+    ring = torch.stack([torch.cos(angle), torch.sin(angle)], -1)  # [8, 2]
+    offsets = torch.cat([ring.new_zeros(1, 2), ring * tolerance / 2, ring * tolerance])  # [17, 2]
+    if tolerance <= 0:
+        offsets = offsets[:1]
+    probes = points[..., None, :] + offsets  # [B, ..., 17, 2]
+    return ~maps.is_drivable(probes).any(-1)
 
 
 def collision_types(

@@ -235,16 +235,17 @@ def test_events_match_hand_computed_times():
     assert float(ev["collision_time"][0]) == pytest.approx(2.6)  # the first 0.1 s step after contact
     assert not bool(ev["offroad"][0]) and not bool(ev["hard_brake"][0])
     # drifting right at 1 m/s from the lane centre (heading 0): the footprint's right corners (0.95 m
-    # right of the centre) leave the road (y < -3.5, the raster's nearest pixel) after 0.8 s, so off road
-    # at the first 0.1 s step after it, 0.9 s (the centre would leave after 1.75 s: 1.8 s at 0.1 s steps,
-    # 2.0 s at the 0.5 s steps); braking 10 -> 7 m/s in one step is -6 m/s^2
+    # right of the centre) are 0.3 m (nuPlan's tolerance) beyond the road's edge (y < -3.5 - 0.3, the
+    # raster's nearest pixel) after 1.1 s, so off road at the first 0.1 s step after it, 1.2 s (the
+    # centre: 2.1 s with the tolerance, 1.8 s without, 2.0 s at the 0.5 s steps; a corner without the
+    # tolerance: 0.9 s); braking 10 -> 7 m/s in one step is -6 m/s^2
     drift = states.clone()
     drift[:, 0] = 2.0 * t
     drift[:, 1] = LANE - t
     drift[3:, 3] = 7.0
     ev = events(world, Rollout(states=drift[None], start=OPEN, predictor_calls=1))
     assert not bool(ev["collision"][0])
-    assert bool(ev["offroad"][0]) and float(ev["offroad_time"][0]) == pytest.approx(0.9)
+    assert bool(ev["offroad"][0]) and float(ev["offroad_time"][0]) == pytest.approx(1.2)
     assert bool(ev["hard_brake"][0]) and float(ev["min_acc"][0]) == pytest.approx(-6.0)
 
 
