@@ -164,6 +164,7 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     for name, attack in attacks.items():
         groups.setdefault(getattr(attack, "num_frames", 1), {})[name] = attack
     results: dict[str, dict[str, Any]] = {}
+    records: dict[str, dict[str, list]] | None = {} if cfg.eval.get("records") else None
     for frames, group in sorted(groups.items()):
         results |= evaluate_attacks(
             predictor,
@@ -179,9 +180,12 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
             figure_scenes=cfg.eval.figure_scenes,
             bounds=PhysicalBounds(**cfg.eval.bounds),
             realism=cfg.eval.realism,
+            records=records,
         )
     results = {name: results[name] for name in attacks}
     (output_dir / "robustness.json").write_text(json.dumps(results, indent=2))
+    if records is not None:  # per attacked scene row, for scene-bootstrap intervals (trainers.bootstrap)
+        (output_dir / "records.json").write_text(json.dumps(records))
     model = cfg.ckpt_path or f"{cfg.model._target_} (no checkpoint)"
     notes = [
         f"model: {model}",
@@ -197,7 +201,9 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         tb.experiment.flush()
     log.info("outputs: %s", output_dir.resolve())
     print(
-        f"Robustness outputs: {output_dir.resolve()} (robustness.json, robustness.md, figures/, tensorboard/)"
+        f"Robustness outputs: {output_dir.resolve()} (robustness.json, robustness.md, "
+        + ("records.json, " if records is not None else "")
+        + "figures/, tensorboard/)"
     )
     return results
 

@@ -45,8 +45,6 @@ class FitCache:
 
     def query_keys(self, scene_name: list[str], frame: Tensor, agent_id: Tensor, rows: Tensor) -> Tensor:
         """int64 keys [M] of agents `agent_id` [M] in scenes rows [M] (indices into scene_name / frame)."""
-        if frame is None or not scene_name:
-            raise ValueError("FitCache needs batches with scene_name, frame and agent_id (loader records)")
         ids = torch.tensor(
             [self.scene_ids.setdefault(name, len(self.scene_ids)) for name in scene_name], dtype=torch.long
         )

@@ -194,7 +194,8 @@ def candidate_fits(
     fit_index = torch.full_like(batch.agent_type, -1)
     fit_index[cand] = torch.arange(len(cand[0]), device=batch.device)
     j = (batch.hist_len - 1) * factor + 1
-    if len(cand[0]) and cache is not None:
+    keyed = batch.agent_id is not None and batch.frame is not None and bool(batch.scene_name)
+    if len(cand[0]) and cache is not None and keyed:  # a hand-made batch without record ids: no cache
         states, controls, fit = cached_fits(batch, cand, bounds, factor, cache)
     elif len(cand[0]):
         states, controls, fit = fit_agents(batch, cand, bounds, factor)

@@ -1,6 +1,7 @@
 """DLow sampler for AgentFormer (stage 2; Yuan & Kitani, ECCV 2020, as used by AgentFormer).
 
-A frozen stage-1 AgentFormer encodes the scene; a Q-net maps each agent's pooled context to K latent codes
+A frozen stage-1 AgentFormer (trainable with `finetune_predictor`, for robust fine-tuning of the whole
+released predictor) encodes the scene; a Q-net maps each agent's pooled context to K latent codes
 (z_k = b_k, the mean, in training and at inference: the original's `share_eps` + `train_w_mean`; the scale
 A_k only enters the KL term), which the frozen decoder turns into K diverse futures. Losses: KL to the
 learned prior (weight 0.1, per-scene free bits 10), diversity exp(-d^2 / scale) over sample pairs, and
@@ -56,6 +57,7 @@ class AgentFormerDLow(Predictor):
         diversity_weight: float = 1.0,
         diversity_scale: float = 2.0,
         recon_weight: float = 5.0,
+        finetune_predictor: bool = False,
     ) -> None:
         super().__init__()
         if predictor is None:
@@ -87,7 +89,9 @@ class AgentFormerDLow(Predictor):
                 what="the stage-1 architecture (model.predictor)",
             )
             self.predictor_loaded.fill_(True)
-        self.predictor.requires_grad_(False)
+        # the recipe's stage 2 trains the Q-net alone; robust fine-tuning may train stage 1 with it (its
+        # modules still run in eval mode: no dropout, no scene rotation, as the Q-net was trained with)
+        self.predictor.requires_grad_(finetune_predictor)
         self.predictor.eval()
         self.default_num_samples = num_samples
         self.z_dim = self.predictor.z_dim
@@ -104,7 +108,7 @@ class AgentFormerDLow(Predictor):
         self.recon_weight = recon_weight
 
     def train(self, mode: bool = True) -> AgentFormerDLow:
-        """The frozen predictor always runs in eval mode (no dropout, no scene rotation)."""
+        """The stage-1 predictor always runs in eval mode (no dropout, no scene rotation)."""
         super().train(mode)
         self.predictor.eval()
         return self

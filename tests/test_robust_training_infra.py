@@ -331,3 +331,19 @@ def test_grid_table_pairs_rows_with_benign_on_the_same_scenes(tmp_path):
     assert (tmp_path / victim / "tradeoff.png").stat().st_size > 1000
     text = robust_grid.compare(tmp_path, victim, "rob_ours", "benign", replicates=200)
     assert "| opt_init | -0.500 [" in text and "| none | 0.000 [" in text
+
+
+def test_dlow_finetune_predictor_trains_stage_one_too(tmp_path):
+    from hydra.utils import instantiate
+
+    for flag in (False, True):
+        cfg = compose_config(
+            "train", ["victim=agentformer_small_dlow_nuscenes_map", f"model.finetune_predictor={flag}"]
+        )
+        model = instantiate(cfg.model)
+        groups = model.param_groups(1e-3)
+        trained = {id(p) for g in groups for p in g["params"]}
+        stage1 = {id(p) for p in model.predictor.parameters()}
+        assert (stage1 <= trained) is flag and (not stage1 & trained) is (not flag)
+        model.train()
+        assert not model.predictor.training  # stage 1 runs in eval mode either way

@@ -12,3 +12,5 @@ recon_weight: 5.0
 # stage-1 architecture: null reads it from the checkpoint (its stored model_config); give it explicitly to
 # rebuild a DLow checkpoint without the stage-1 file
 predictor: null
+# robust fine-tuning of the whole predictor: stage 1 trains with the Q-net (false: the Q-net alone)
+finetune_predictor: false

@@ -20,6 +20,7 @@ data:
   bucket_by_agents: true
 model:
   diversity_weight: 0.1
+  finetune_predictor: false  # the pilot's choice (docs/robust_training.md); true: stage 1 + Q-net
   # the release's stage-1 architecture (its stored model_config; tests/test_robust_training_infra.py checks
   # that the two agree)
   predictor:
