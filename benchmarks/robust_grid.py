@@ -48,15 +48,26 @@ ATTACKS = ("none", "search_star", "opt_init", "opt_end")
 # rows of the table, in order (`name@K`: the attack with K PGD steps, e.g. the 5-step check of the pilot)
 TABLE_ATTACKS = ("none", "search_star", "opt_init", "opt_end", "opt_init@5")
 TABLE_METRICS = ("minADE_5", "minFDE_5", "MR_5", "ORR_5")
-# the paper's Table C (AgentFormer with map, nuScenes; ADE / FDE / MR / ORR), reference-notes §8
-PAPER_TABLE_C = {
-    ("benign", "none"): (1.83, 3.81, 0.282, 0.047),
-    ("benign", "opt_init"): (3.39, 5.75, 0.440, 0.104),
-    ("rob_search", "none"): (2.69, 5.82, 0.378, 0.102),
-    ("rob_search", "opt_init"): (2.81, 5.92, 0.422, 0.138),
-    ("rob_ours", "none"): (2.38, 5.03, 0.351, 0.081),
-    ("rob_ours", "opt_init"): (2.54, 5.21, 0.364, 0.089),
+# the paper's numbers (ADE / FDE / MR / ORR), reference-notes section 8: Table C for AgentFormer with map,
+# Table 1's benign and Opt-init rows for Trajectron++ with map (the paper has no Table C for it)
+PAPER = {
+    "agentformer": {
+        ("benign", "none"): (1.83, 3.81, 0.282, 0.047),
+        ("benign", "opt_init"): (3.39, 5.75, 0.440, 0.104),
+        ("rob_search", "none"): (2.69, 5.82, 0.378, 0.102),
+        ("rob_search", "opt_init"): (2.81, 5.92, 0.422, 0.138),
+        ("rob_ours", "none"): (2.38, 5.03, 0.351, 0.081),
+        ("rob_ours", "opt_init"): (2.54, 5.21, 0.364, 0.089),
+    },
+    "trajectron": {
+        ("benign", "none"): (1.88, 4.10, 0.351, 0.079),
+        ("benign", "opt_init"): (3.20, 8.56, 0.572, 0.159),
+    },
 }
+
+
+def paper_numbers(victim: str) -> dict:
+    return next((v for k, v in PAPER.items() if victim.startswith(k)), {})
 
 
 @dataclass(frozen=True)
@@ -355,7 +366,9 @@ def markdown(out: dict) -> str:
         "",
         "Mean over seeds [95 % CI, bootstrap over scenes]; (difference to Benign under the same attack, "
         "paired over the same scenes [95 % CI]); seed SD in the last column. `python -m "
-        f"benchmarks.robust_grid --victim {out['victim']} --table` rebuilds this from the job results.",
+        f"benchmarks.robust_grid --victim {out['victim']} --table` rebuilds this from the job results. "
+        "Paper: its Table C for AgentFormer (full size, whole val, trained to convergence), its Table 1 "
+        "(benign model) for Trajectron++.",
         "",
         "| row | seeds | attack | "
         + " | ".join(TABLE_METRICS)
@@ -380,7 +393,7 @@ def markdown(out: dict) -> str:
                     )
                 parts.append(text)
             sd = cell[attack].get("minADE_5", {}).get("seed_sd")
-            paper = PAPER_TABLE_C.get((row, attack))
+            paper = paper_numbers(out["victim"]).get((row, attack))
             lines.append(
                 f"| {row} | {len(cell['seeds'])} | {attack} | "
                 + " | ".join(parts)
