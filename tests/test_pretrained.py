@@ -29,6 +29,7 @@ PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
 RELEASES = {
     "agentformer_small_dlow_nuscenes_map": "models.dlow.AgentFormerDLow",
     "trajectron_nuscenes_map": "models.trajectron.Trajectron",
+    "trajectron_nuscenes_map_benign": "models.trajectron.Trajectron",  # Table C's Benign control
     "lstm_nuscenes": "models.lstm.LSTMPredictor",
 }
 # ETH/UCY releases: name -> (model class, the fold whose test scene they never saw in training)
