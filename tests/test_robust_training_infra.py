@@ -347,3 +347,28 @@ def test_dlow_finetune_predictor_trains_stage_one_too(tmp_path):
         assert (stage1 <= trained) is flag and (not stage1 & trained) is (not flag)
         model.train()
         assert not model.predictor.training  # stage 1 runs in eval mode either way
+
+
+def test_sweep_plot_reads_every_finished_trial_and_finds_the_best(tmp_path):
+    from benchmarks import sweep_plot
+
+    for i, (w, objective) in enumerate([(0.1, 3.4), (0.5, 3.2), (0.7, 3.3)]):
+        job = tmp_path / str(i)
+        (job / ".hydra").mkdir(parents=True)
+        (job / ".hydra" / "overrides.yaml").write_text(f"- regime.clean_weight={w}\n- experiment=rob_ours\n")
+        (job / "metrics.json").write_text(
+            json.dumps(
+                {
+                    "val/selection_minADE_5": objective,
+                    "val/minADE_5": 3.0,
+                    "val_adv/a/minADE_5": 2 * objective - 3.0,
+                    "val_adv/b/minADE_5": 3.1,
+                }
+            )
+        )
+    (tmp_path / "3" / ".hydra").mkdir(parents=True)  # a trial still running: no metrics yet
+    rows = sweep_plot.trials(tmp_path, "regime.clean_weight", "val/selection_minADE_5")
+    assert [r["regime.clean_weight"] for r in rows] == [0.1, 0.5, 0.7]
+    assert rows[0]["worst_attacked_minADE_5"] == pytest.approx(3.8)
+    out = sweep_plot.plot(rows, "regime.clean_weight", "val/selection_minADE_5", tmp_path / "s.png", "t")
+    assert out.stat().st_size > 1000
