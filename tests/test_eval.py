@@ -18,7 +18,7 @@ from tests.helpers import compose_config
 from train import train
 from trainers.metrics import TrajectoryMetrics
 from trainers.module import load_predictor
-from trainers.robustness import evaluate_attacks, format_table, format_value
+from trainers.robustness import evaluate_attacks, format_table, format_value, prediction_seed
 
 TINY = ["data.num_train=48", "data.num_test=24", "data.eval_batch_size=12", "eval.figures=1"]
 FIVE = "attacks=[none,search,search_star,opt_end,opt_init]"
@@ -60,12 +60,12 @@ KEYS = {
 
 
 def clean_metrics(predictor, cfg, max_batches, attacked_only, seed=0):
-    """The benign metrics computed directly: batch i sampled under manual_seed(seed + i) (documented)."""
+    """The benign metrics computed directly: batch i sampled under prediction_seed(seed, i) (documented)."""
     metrics = TrajectoryMetrics(cfg.data.num_samples)
     for i, batch in enumerate(scored_loader(cfg)):
         if max_batches is not None and i >= max_batches:
             break
-        torch.manual_seed(seed + i)
+        torch.manual_seed(prediction_seed(seed, i))
         with torch.no_grad():
             samples = predictor.eval()(batch, num_samples=cfg.data.num_samples).samples
         mask = None
@@ -279,3 +279,59 @@ def test_undefined_curve_similarities_are_counted_not_averaged():
     assert out["changed"] == 2
     assert out["similarity_undefined/curve_length"] == 2 and "similarity/curve_length" not in out
     assert out["similarity_undefined/frechet"] == 0 and math.isfinite(out["similarity/frechet"])
+
+
+class NoisyVelocity(ConstantVelocity):
+    """Constant velocity plus latent-like noise from the global RNG: a stochastic predictor whose draws
+    can be told apart."""
+
+    def forward(self, batch, num_samples=None):
+        pred = super().forward(batch, num_samples)
+        return pred.__class__(samples=pred.samples + torch.randn(pred.samples.shape), probs=pred.probs)
+
+
+class SeenDraws:
+    """The benign row, after a predictor call under `attack_mode(predictor, seed)`, the draws an attack
+    with this seed optimises against."""
+
+    def __init__(self, seed: int) -> None:
+        self.seed, self.seen = seed, []
+
+    def __call__(self, predictor, batch):
+        from advdo.scenes import attack_mode
+
+        with attack_mode(predictor, self.seed):  # grad enabled, as in an attack's steps
+            self.seen.append(predictor(batch, num_samples=5).samples.detach())
+        return NoAttack()(predictor, batch)
+
+
+def test_scored_predictions_never_reuse_an_attacks_draws():
+    """An attack seeded s optimises under manual_seed(s); the evaluation must not score batch i with the
+    same latent draws for any small s (it used seed + i: batch 0 of an eval with seed 0 collided)."""
+    batch = make_batch(batch_size=3, num_agents=4)
+    predictor = NoisyVelocity()
+    scored = []
+    original = predictor.forward
+
+    def recording(b, num_samples=None):
+        out = original(b, num_samples)
+        if not torch.is_grad_enabled():  # the evaluation's own (no-grad) calls, not the attack's
+            scored.append(out.samples)
+        return out
+
+    predictor.forward = recording
+    for seed in (0, 1):
+        attacks = {f"seen{s}": SeenDraws(s) for s in range(3)}
+        scored.clear()
+        evaluate_attacks(predictor, [batch, batch], attacks, 5, progress=False, seed=seed)
+        seen = [x for attack in attacks.values() for x in attack.seen]
+        assert scored and seen
+        for attack_draw in seen:
+            assert not any(torch.equal(attack_draw, draw) for draw in scored)
+    # and the scored draws are reproducible: a second evaluation with the same seed scores the same draws
+    scored.clear()
+    evaluate_attacks(predictor, [batch], {"seen0": SeenDraws(0)}, 5, progress=False, seed=0)
+    first = list(scored)
+    scored.clear()
+    evaluate_attacks(predictor, [batch], {"seen0": SeenDraws(0)}, 5, progress=False, seed=0)
+    assert all(torch.equal(a, b) for a, b in zip(first, scored, strict=True))

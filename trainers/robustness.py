@@ -35,9 +35,11 @@ dict (K = `num_samples`):
 
 A consecutive-frame attack (`attack.num_frames` = L_p > 1) needs batches with H + L_p - 1 history steps;
 its predictions are scored on the L_p windows (`advdo.scenes.consecutive_windows`) and realism on the
-whole long history. Predictions of batch i are drawn under `torch.manual_seed(seed + i)` (benign and
-adversarial alike, the global RNG state restored), so a stochastic model's sampling noise does not count
-as attack effect and `none` reproduces the clean metrics.
+whole long history. Predictions of batch i are drawn under `torch.manual_seed(prediction_seed(seed, i))`
+(benign and adversarial alike, the global RNG state restored), so a stochastic model's sampling noise
+does not count as attack effect and `none` reproduces the clean metrics. The seed is derived, not
+`seed + i`: an attack configured with seed s optimises under `manual_seed(s)`, and scoring batch s - seed
+under the same seed would hand it the very latent draws it is judged with.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ from torch import Tensor, nn
 from advdo.bounds import PhysicalBounds
 from advdo.realism import SIMILARITIES, curve_similarity, history_deviation, violation_rate
 from advdo.scenes import SKIP_NAMES, AttackResult, consecutive_windows
+from advdo.seeding import derive_seed
 from data.batch import SceneBatch
 from planning.cost import PREDICTIVE_COLLISION_WEIGHT, agent_weights, aggregated_sensitivity, nearby_agents
 from planning.ego import select_ego
@@ -66,6 +69,8 @@ from trainers.metrics import PlanningAwareMetrics, TrajectoryMetrics, per_agent_
 from trainers.plotting import plot_scenes
 
 Attack = Callable[[nn.Module, SceneBatch], AttackResult]
+# derived-seed purpose of the scored predictions (trainers.regimes uses 1-6, 9, 10; advdo.adaptive 7, 8)
+PREDICTIONS = 11
 GROUPS = ("", "motion/", "interaction/", "all_scenes/", "benign/", "benign/motion/", "benign/interaction/")
 SKIP_REASONS = tuple(SKIP_NAMES.values())
 COUNT_KEYS = (
@@ -211,10 +216,10 @@ def evaluate_attacks(
                 if same_rows and frames in benign_cache:
                     benign = benign_cache[frames]
                 else:
-                    benign = _predict(predictor, clean_in, num_samples, seed + i)
+                    benign = _predict(predictor, clean_in, num_samples, prediction_seed(seed, i))
                     if same_rows:
                         benign_cache[frames] = benign
-                adv = _predict(predictor, adv_in, num_samples, seed + i)
+                adv = _predict(predictor, adv_in, num_samples, prediction_seed(seed, i))
                 tallies[name].update(clean, result, benign, adv, frames, batch.batch_size, i)
                 if records is not None and frames == 1:
                     scene_records(records.setdefault(name, {}), clean, result, benign, adv, num_samples)
@@ -291,6 +296,12 @@ def _bar(enabled: bool, description: str, total: int | None) -> Iterator[Callabl
     with Progress(*columns) as bar:
         task = bar.add_task(description, total=total)
         yield lambda: bar.advance(task)
+
+
+def prediction_seed(seed: int, batch_index: int) -> int:
+    """The seed of batch `batch_index`'s scored predictions: a derived 63-bit seed, so that no attack's
+    own small integer seed (`attack_mode(predictor, seed)`) ever equals it."""
+    return derive_seed(seed, PREDICTIONS, batch_index)
 
 
 def _predict(predictor: nn.Module, batch: SceneBatch, k: int, seed: int) -> Tensor:
