@@ -1,10 +1,11 @@
 """Robustness of a predictor under attacks: `python eval.py [ckpt_path=...] [attacks=[...]] [key=value ...]`.
 
 A thin Hydra wrapper around `evaluate(cfg)`: loads only the scored split, rebuilds the predictor from the
-checkpoint (or `model=...` without one), runs every attack of `attacks` (`trainers.robustness`) and
-writes `robustness.json`, `robustness.md`, `attacks.yaml` (the resolved attack configs), `figures/` and
-`tensorboard/` in the run dir. `search` needs dataset-statistics bounds of the TRAINING split: they are
-computed once (the train split is loaded for that only) and cached as JSON under `paths.cache_dir`.
+checkpoint (or `model=...` without one), wraps it in `defence` if one is configured (`models.defence`),
+runs every attack of `attacks` (`trainers.robustness`) and writes `robustness.json`, `robustness.md`,
+`attacks.yaml` (the resolved attack configs), `figures/` and `tensorboard/` in the run dir. `search` needs
+dataset-statistics bounds of the TRAINING split: they are computed once (the train split is loaded for that
+only) and cached as JSON under `paths.cache_dir`.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from torch.utils.data import DataLoader
 from advdo.bounds import PhysicalBounds
 from data.datamodule import datamodule_from_config
 from models.checkpoint import exit_on_checkpoint_error, instantiate_predictor, load_checkpoint
+from models.defence import check_attacks, defended, describe
 from trainers import regimes
 from trainers.module import check_checkpoint_data, load_predictor
 from trainers.robustness import evaluate_attacks, report
@@ -95,8 +97,9 @@ def _attack_choice() -> str:
 
 
 def build_predictor(cfg: DictConfig, key: str = "ckpt_path") -> nn.Module:
-    """The checkpoint's predictor (its stored model config), or `model` untrained without ckpt_path;
-    `key` names where the checkpoint came from in a CheckpointError (`--ckpts` for benchmarks.transfer)."""
+    """The checkpoint's predictor (its stored model config), or `model` untrained without ckpt_path, inside
+    `defence` when one is configured; `key` names where the checkpoint came from in a CheckpointError
+    (`--ckpts` for benchmarks.transfer)."""
     if cfg.get("ckpt_path"):
         predictor, hparams = load_predictor(cfg.ckpt_path, map_location=cfg.device, key=key)
         model_config = hparams.get("model_config", {})
@@ -108,7 +111,7 @@ def build_predictor(cfg: DictConfig, key: str = "ckpt_path") -> nn.Module:
         predictor = instantiate_predictor(cfg.model)
         if predictor.trainable:
             log.warning("no ckpt_path: evaluating an untrained %s", type(predictor).__name__)
-    return predictor.to(cfg.device)
+    return defended(predictor, cfg.get("defence")).to(cfg.device)
 
 
 def dataset_bounds(cfg: DictConfig) -> Path:
@@ -159,6 +162,7 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     (output_dir / "attacks.yaml").write_text(OmegaConf.to_yaml(resolved))
     attacks = {name: instantiate(c) for name, c in configs.items()}
     predictor = build_predictor(cfg)
+    check_attacks(predictor, attacks)
     tb = tensorboard_logger(cfg)
     groups: dict[int, dict] = {}
     for name, attack in attacks.items():
@@ -187,10 +191,12 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
     if records is not None:  # per attacked scene row, for scene-bootstrap intervals (trainers.bootstrap)
         (output_dir / "records.json").write_text(json.dumps(records))
     model = cfg.ckpt_path or f"{cfg.model._target_} (no checkpoint)"
+    defence = describe(predictor)
     notes = [
         f"model: {model}",
         f"data: {cfg.data.name}, split {cfg.eval.split}"
         + (f", first {cfg.eval.max_batches} batches" if cfg.eval.max_batches else ", all batches"),
+        *([f"defence: {defence}"] if defence else []),
         f"K = {cfg.data.num_samples}; rates (MR, ORR, VR, changes) in percent, distances in metres",
         "metrics over the scored agents of the attacked scenes unless the table says otherwise",
     ]

@@ -7,6 +7,9 @@ defaults:
   - model: constant_velocity
   # optional single attack, tuned with ordinary overrides (attack.steps=10); replaces `attacks`
   - attack: null
+  # optional test-time defence around the predictor (docs/defences.md): randomized_smoothing,
+  # trajectory_smoothing
+  - defence: null
   - logger: tensorboard
   - paths: default
 

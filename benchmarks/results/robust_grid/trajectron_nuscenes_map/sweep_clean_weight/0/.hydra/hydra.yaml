@@ -20,8 +20,8 @@ hydra:
       warn_independent_sampling: true
     _target_: hydra_plugins.hydra_optuna_sweeper.optuna_sweeper.OptunaSweeper
     direction: minimize
-    storage: null
-    study_name: ${oc.select:label,train}
+    storage: sqlite:///benchmarks/results/robust_grid/trajectron_nuscenes_map/sweep_clean_weight/study.db
+    study_name: clean_weight
     n_trials: 8
     n_jobs: 1
     max_failure_rate: 0.0
@@ -137,6 +137,8 @@ hydra:
   overrides:
     hydra:
     - hydra.sweep.dir=benchmarks/results/robust_grid/trajectron_nuscenes_map/sweep_clean_weight
+    - hydra.sweeper.storage=sqlite:///benchmarks/results/robust_grid/trajectron_nuscenes_map/sweep_clean_weight/study.db
+    - hydra.sweeper.study_name=clean_weight
     task:
     - regime.clean_weight=0.43905080314185985
     - victim=trajectron_nuscenes_map
@@ -163,18 +165,18 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /work/main
+    cwd: /work/run
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/main/conf
+    - path: /work/run/conf
       schema: file
       provider: main
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/benchmarks/results/robust_grid/trajectron_nuscenes_map/sweep_clean_weight/0
+    output_dir: /work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/sweep_clean_weight/0
     choices:
       debug: null
       hparams_search: optuna_clean_weight

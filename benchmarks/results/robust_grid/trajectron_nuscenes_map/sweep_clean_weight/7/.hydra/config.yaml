@@ -81,7 +81,7 @@ regime:
   _target_: trainers.regimes.Adversarial
   attack_steps: 1
   attack_iterate: last
-  clean_weight: 0.7437122840222642
+  clean_weight: 0.14352432932993503
   adv_fraction: 1.0
   clean_weight_start: null
   schedule_epochs: 0

@@ -1,4 +1,4 @@
-- regime.clean_weight=0.7437122840222642
+- regime.clean_weight=0.14352432932993503
 - victim=trajectron_nuscenes_map
 - experiment=rob_ours_fast
 - hparams_search=optuna_clean_weight
