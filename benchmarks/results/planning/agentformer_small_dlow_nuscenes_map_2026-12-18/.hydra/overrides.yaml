@@ -1,0 +1,5 @@
+- ckpt_path=pretrained/agentformer_small_dlow_nuscenes_map.ckpt
+- data=nuscenes
+- data.test_split=val
+- attacks=[none,opt_init,sequential]
+- num_scenes=150
