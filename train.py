@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 from pathlib import Path
 from typing import Any
 
@@ -236,6 +237,8 @@ def _scalars(values: dict) -> dict[str, float]:
 
 
 _MISSING = object()
+# a sweep expression of Hydra's override grammar, not a fixed value
+SWEEP_VALUE = re.compile(r"^\s*(interval|range|choice|tag|glob)\(|.*,")
 
 
 class SweepGuard(Callback):
@@ -272,6 +275,18 @@ def check_sweep(config: DictConfig, option: str | None, regime: str | None, atta
     missing = [key for key in params if OmegaConf.select(config, key, default=_MISSING) is _MISSING]
     if missing:
         raise ValueError(f"{where} sweeps {missing}, which the configured run ({label}) does not have")
+    # key=value on the command line fixes a swept key: the sweeper then runs n_trials copies of one run
+    fixed = [
+        str(o)
+        for o in OmegaConf.select(config, "hydra.overrides.task", default=None) or []
+        if str(o).partition("=")[0].lstrip("+~") in params and not SWEEP_VALUE.match(str(o).partition("=")[2])
+    ]
+    if fixed:
+        raise ValueError(
+            f"{where} sweeps {sorted(params)}, but the command line fixes {fixed}: every trial would be the "
+            "same run; drop the override, give the key a sweep (e.g. interval(0, 1)), or run without "
+            "hparams_search"
+        )
 
 
 class SweepSummary(Callback):

@@ -138,3 +138,18 @@ def test_sweep_guard_runs_before_any_trial(tmp_path):
     assert proc.returncode != 0
     assert "sweeps Adversarial training, but Benign" in proc.stderr
     assert not any(p.is_dir() and p.name.isdigit() for p in sweep.glob("*"))  # no trial started
+
+
+def test_a_swept_key_fixed_on_the_command_line_is_refused():
+    """`hparams_search=... regime.clean_weight=1.0` ran n_trials identical trials (hydra.mode is MULTIRUN and
+    the sweeper keeps a fixed override): refused before the first trial; a sweep expression is accepted."""
+    sweep = ("experiment=rob_ours_fast", "hparams_search=optuna_clean_weight")
+    with pytest.raises(ValueError, match=r"fixes \['regime.clean_weight=1.0'\]"):
+        guard(compose_sweep(*sweep, "regime.clean_weight=1.0"))
+    guard(compose_sweep(*sweep, "seed=1"))
+    from omegaconf import open_dict
+
+    spaced = compose_sweep(*sweep)  # compose() refuses sweep syntax: add it as the command line holds it
+    with open_dict(spaced):
+        spaced.hydra.overrides.task.append("regime.clean_weight=interval(0.5, 1.0)")
+    guard(spaced)
