@@ -184,7 +184,7 @@ def test_gain_removed_is_the_share_of_the_attack_gain():
 # ---- victim x row job selection ----
 
 
-@pytest.mark.parametrize("row", ["benign", "rob_ours", "rob_ours_fast", "robusttraj"])
+@pytest.mark.parametrize("row", ["benign", "rob_ours", "rob_ours_fast", "rob_ours_tuned", "robusttraj"])
 def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_regime(row):
     cfg = compose_config("train", ["victim=trajectron_nuscenes_map", f"experiment={row}"])
     assert cfg.model._target_ == "models.trajectron.Trajectron" and list(cfg.model.node_types) == ["VEHICLE"]
@@ -197,6 +197,10 @@ def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_re
     if row == "rob_ours_fast":
         assert cfg.regime.attack_steps == 1 and list(cfg.attack.random_start) == [1.0, 0.05]
         assert cfg.attack.acc_step == pytest.approx(1.0)
+    if row == "rob_ours_tuned":  # the sweep's clean weight on the paper's PGD-10 training attack
+        assert cfg.regime.clean_weight == pytest.approx(0.79) and cfg.regime.attack_steps == 10
+    elif row != "robusttraj":
+        assert cfg.get("regime").get("clean_weight", 0.0) == 0.0
 
 
 @pytest.mark.parametrize("victim", ["trajectron_nuscenes_map", "agentformer_small_dlow_nuscenes_map"])
