@@ -88,16 +88,10 @@ class RepeatedRaster(RasterMap):
         values = self.base.is_set(self._fold(flat), channel)  # [B, copies * M]
         return self._unfold(values, flat.shape[1]).reshape(points.shape[:-1])
 
-    def patches(
-        self,
-        centers: Tensor,
-        headings: Tensor,
-        size_px: int = 100,
-        resolution: float = 3.0,
-        behind_px: int = 10,
-    ) -> Tensor:
+    def patches(self, centers: Tensor, headings: Tensor, **crop) -> Tensor:
+        """`RasterMap.patches` (its crop keywords and defaults) of the copies, sampled from `base`."""
         n = centers.shape[1]
-        out = self.base.patches(self._fold(centers), self._fold(headings), size_px, resolution, behind_px)
+        out = self.base.patches(self._fold(centers), self._fold(headings), **crop)
         return self._unfold(out, n)  # [copies * B, N, 3, P, P]
 
     def to(self, device: torch.device | str) -> RepeatedRaster:
