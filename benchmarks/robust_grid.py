@@ -15,7 +15,8 @@ Resumable at every level, so a stopped session loses at most the epoch in progre
 - a job whose `result.json` exists is skipped;
 - a job with `checkpoints/last.ckpt` but no `weights.ckpt` resumes training from it
   (`ckpt_path=.../last.ckpt`);
-- a job with `weights.ckpt` (its final predictor weights, release layout) but no evaluation is evaluated.
+- a job with `weights.ckpt` (its final predictor weights, release layout) but no evaluation is evaluated;
+- an evaluation that finished but is missing from `result.json` (stopped in between) is entered, not rerun.
 `--hours` stops starting new jobs after that much wall time (a piece of the experiment); running jobs
 finish. After each job the victim's `table.md` / `table.json` are rewritten from every finished job:
 mean over seeds, 95 % CI by a bootstrap over scenes (`trainers.bootstrap`, the same scene draws for
@@ -38,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from models.checkpoint import load_checkpoint
 from trainers import bootstrap
@@ -180,11 +182,35 @@ def run_job(
             "logger=none",
             *eval_extra,
         ]
-        seconds = run_logged(command, log, env)
-        metrics = json.loads((out / "robustness.json").read_text())[name]
-        result["attacks"][attack] = {"metrics": metrics, "seconds": seconds, "command": " ".join(command[1:])}
+        entry = finished_eval(out, name, command, weights)
+        if entry is None:
+            seconds = run_logged(command, log, env)
+            metrics = json.loads((out / "robustness.json").read_text())[name]
+            entry = {"metrics": metrics, "seconds": seconds}
+        result["attacks"][attack] = {**entry, "command": " ".join(command[1:])}
         result_path.write_text(json.dumps(result, indent=2))  # after every attack: nothing is lost
     return result
+
+
+def finished_eval(out: Path, name: str, command: Sequence[str], weights: Path) -> dict | None:
+    """The result of an evaluation that finished in `out` but was not yet entered in result.json (the
+    grid stopped in between), or None. It counts only if it ran this command's overrides (the
+    checkpoint's path aside: a job dir may move) after the weights were last written."""
+    robustness, records, overrides = (
+        out / "robustness.json",
+        out / "records.json",
+        out / ".hydra" / "overrides.yaml",
+    )
+    if not (robustness.is_file() and records.is_file() and overrides.is_file()):
+        return None
+    if robustness.stat().st_mtime < weights.stat().st_mtime:
+        return None
+    ran = [o for o in OmegaConf.load(overrides) if not str(o).startswith("ckpt_path=")]
+    wanted = [o for o in command[2:] if not o.startswith(("ckpt_path=", "hydra."))]
+    metrics = json.loads(robustness.read_text()).get(name)
+    if ran != wanted or metrics is None:
+        return None
+    return {"metrics": metrics, "seconds": metrics.get("seconds"), "reused": True}
 
 
 def train(job: Job, d: Path, extra: Sequence[str], log: Path, env: dict[str, str]) -> None:

@@ -251,7 +251,10 @@ def _fake_runs(monkeypatch, tmp_path):
             attack = args["attacks"].strip("[]")
             records = {"scene": ["a", "b"], "agents": [1.0, 2.0], "minADE_5": [1.0, 4.0]}
             (out / "records.json").write_text(json.dumps({attack: records}))
-            (out / "robustness.json").write_text(json.dumps({attack: {"minADE_5": 3.0}}))
+            (out / "robustness.json").write_text(json.dumps({attack: {"minADE_5": 3.0, "seconds": 0.5}}))
+            (out / ".hydra").mkdir(exist_ok=True)
+            overrides = [a for a in command[2:] if not a.startswith("hydra.")]
+            (out / ".hydra" / "overrides.yaml").write_text("".join(f"- {a}\n" for a in overrides))
         return 1.0
 
     monkeypatch.setattr(robust_grid, "run_logged", run)
@@ -295,6 +298,23 @@ def test_grid_resumes_training_from_last_ckpt_and_evaluates_existing_weights(mon
     (od / "train.json").write_text(json.dumps({"seconds": 5.0, "optimizer_steps": 7, "val": {}}))
     robust_grid.run_job(other, tmp_path, ["none"], 4, [], [], 1)
     assert [c[1] for c in commands[2:]] == ["eval.py"]  # trained already: only evaluated
+
+
+def test_grid_enters_a_finished_evaluation_it_has_no_result_of_instead_of_rerunning_it(monkeypatch, tmp_path):
+    commands = _fake_runs(monkeypatch, tmp_path)
+    job = robust_grid.Job("trajectron_nuscenes_map", "benign", 0)
+    robust_grid.run_job(job, tmp_path, ["none", "opt_init"], 4, [], [], 1)
+    result_path = job.dir(tmp_path) / "result.json"
+    result = json.loads(result_path.read_text())
+    del result["attacks"]["opt_init"]  # the grid stopped after eval.py finished, before it wrote this
+    result_path.write_text(json.dumps(result))
+    result = robust_grid.run_job(job, tmp_path, ["none", "opt_init"], 4, [], [], 1)
+    assert len(commands) == 3  # train, none, opt_init: nothing rerun
+    assert result["attacks"]["opt_init"]["reused"] and result["attacks"]["opt_init"]["seconds"] == 0.5
+    del result["attacks"]["opt_init"]
+    result_path.write_text(json.dumps(result))
+    robust_grid.run_job(job, tmp_path, ["none", "opt_init"], 4, [], ["eval.bounds=none"], 1)
+    assert len(commands) == 4  # other overrides: that evaluation is not this one, so it runs again
 
 
 def test_grid_table_pairs_rows_with_benign_on_the_same_scenes(tmp_path):
