@@ -48,7 +48,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GRID = ROOT / "benchmarks" / "results" / "robust_grid"
 ATTACKS = ("none", "search_star", "opt_init", "opt_end")
 # rows of the table, in order (`name@K`: the attack with K PGD steps, e.g. the 5-step check of the pilot)
-TABLE_ATTACKS = ("none", "search_star", "opt_init", "opt_end", "opt_init@5")
+TABLE_ATTACKS = ("none", "search_star", "opt_init", "opt_end", "adaptive", "opt_init@5")
 TABLE_METRICS = ("minADE_5", "minFDE_5", "MR_5", "ORR_5")
 # the paper's numbers (ADE / FDE / MR / ORR), reference-notes section 8: Table C for AgentFormer with map,
 # Table 1's benign and Opt-init rows for Trajectron++ with map (the paper has no Table C for it)
@@ -72,10 +72,17 @@ def paper_numbers(victim: str) -> dict:
     return next((v for k, v in PAPER.items() if victim.startswith(k)), {})
 
 
+# the parameter that `<row>+<defence>@<value>` sets, per conf/defence option
+DEFENCE_PARAMETER = {"randomized_smoothing": "sigma", "trajectory_smoothing": "detect_threshold"}
+# evaluated on every K-th record of each scene instead of --stride (the adaptive evaluation costs about
+# 40 paper-setting attacks: every 8th record, still all 185 val scenes)
+ATTACK_STRIDE = {"adaptive": 8}
+
+
 @dataclass(frozen=True)
 class Job:
     victim: str
-    row: str  # a conf/experiment option (benign, rob_ours, ...)
+    row: str  # a conf/experiment option (benign, rob_ours, ...), or `<row>+<defence>[@<value>]`
     seed: int
 
     def dir(self, root: Path) -> Path:
@@ -85,14 +92,44 @@ class Job:
     def name(self) -> str:
         return f"{self.victim}/{self.row}/seed{self.seed}"
 
+    @property
+    def trained(self) -> Job:
+        """The job whose weights this one evaluates: itself, or for a defended row the undefended one
+        (a test-time defence trains nothing)."""
+        return Job(self.victim, self.row.partition("+")[0], self.seed)
+
+    @property
+    def defence_overrides(self) -> list[str]:
+        """eval.py overrides of the row's test-time defence (none for a plain row)."""
+        _, plus, defence = self.row.partition("+")
+        if not plus:
+            return []
+        name, at, value = defence.partition("@")
+        return [f"defence={name}", *([f"defence.{DEFENCE_PARAMETER[name]}={value}"] if at else [])]
+
 
 def parse_jobs(victim: str, specs: Sequence[str]) -> list[Job]:
-    """`row:0,1,2` specs -> jobs; an unknown row (no conf/experiment/<row>.yaml) is an error."""
+    """`row:0,1,2` specs -> jobs; an unknown row (no conf/experiment/<row>.yaml) is an error. A row
+    `<row>+<defence>[@<value>]` (e.g. `benign+randomized_smoothing@0.1`) evaluates `<row>`'s weights of the
+    same seed under the test-time defence conf/defence/<defence>.yaml, `@<value>` setting its
+    DEFENCE_PARAMETER (sigma for randomized smoothing)."""
     jobs = []
     for spec in specs:
         row, sep, seeds = spec.partition(":")
-        if not (ROOT / "conf" / "experiment" / f"{row}.yaml").is_file():
-            raise SystemExit(f"--jobs {spec!r}: no conf/experiment/{row}.yaml")
+        trained, plus, defence = row.partition("+")
+        if not (ROOT / "conf" / "experiment" / f"{trained}.yaml").is_file():
+            raise SystemExit(f"--jobs {spec!r}: no conf/experiment/{trained}.yaml")
+        if plus:
+            name, at, value = defence.partition("@")
+            if not (ROOT / "conf" / "defence" / f"{name}.yaml").is_file():
+                options = sorted(q.stem for q in (ROOT / "conf" / "defence").glob("*.yaml"))
+                raise SystemExit(f"--jobs {spec!r}: no conf/defence/{name}.yaml; options: {options}")
+            if at and name not in DEFENCE_PARAMETER:
+                raise SystemExit(f"--jobs {spec!r}: defence {name!r} takes no @<value>")
+            try:
+                float(value) if at else None
+            except ValueError:
+                raise SystemExit(f"--jobs {spec!r}: @{value} must be a number") from None
         try:
             jobs += [Job(victim, row, int(s)) for s in (seeds.split(",") if sep else ["0"])]
         except ValueError:
@@ -135,13 +172,16 @@ def run_job(
     job: Job,
     root: Path,
     attacks: Sequence[str],
-    stride: int,
+    default_stride: int,
     train_extra: Sequence[str],
     eval_extra: Sequence[str],
     threads: int,
+    strides: dict[str, int] | None = None,
 ) -> dict:
     """Train (or resume) and evaluate one job under every attack it has no records of yet; returns its
-    result (also in result.json)."""
+    result (also in result.json). Attack `name` is evaluated at data.test_stride `strides[name]`
+    (default ATTACK_STRIDE), else `default_stride`."""
+    strides = ATTACK_STRIDE if strides is None else strides
     d = job.dir(root)
     d.mkdir(parents=True, exist_ok=True)
     result_path = d / "result.json"
@@ -150,8 +190,14 @@ def run_job(
         return result
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     log = d / "job.log"
-    weights = d / "weights.ckpt"
+    trained = job.trained.dir(root)
+    weights = trained / "weights.ckpt"
     if not weights.is_file():
+        if job.trained != job:
+            raise RuntimeError(
+                f"{job.name} evaluates the weights of {job.trained.name}, which has none yet "
+                f"({weights}): list {job.trained.row}:{job.seed} before it in --jobs"
+            )
         train(job, d, train_extra, log, env)
     result = result or {
         "job": job.name,
@@ -160,11 +206,14 @@ def run_job(
         "seed": job.seed,
         "attacks": {},
     }
-    result["train"] = json.loads((d / "train.json").read_text())
+    result["train"] = json.loads((trained / "train.json").read_text())
+    if job.defence_overrides:
+        result["defence"] = job.defence_overrides
     for attack in attacks:
         if attack in result["attacks"]:
             continue
         name, _, steps = attack.partition("@")  # opt_init@5: Opt-init with 5 PGD steps
+        stride = strides.get(name, default_stride)
         out = d / "eval" / attack
         command = [
             sys.executable,
@@ -175,6 +224,7 @@ def run_job(
             f"data.test_stride={stride}",
             f"attacks=[{name}]",
             *([f"+attack_overrides.{name}.steps={int(steps)}"] if steps else []),
+            *job.defence_overrides,
             f"hydra.run.dir={out}",
             "eval.records=true",
             "eval.figures=0",
@@ -187,7 +237,7 @@ def run_job(
             seconds = run_logged(command, log, env)
             metrics = json.loads((out / "robustness.json").read_text())[name]
             entry = {"metrics": metrics, "seconds": seconds}
-        result["attacks"][attack] = {**entry, "command": " ".join(command[1:])}
+        result["attacks"][attack] = {**entry, "stride": stride, "command": " ".join(command[1:])}
         result_path.write_text(json.dumps(result, indent=2))  # after every attack: nothing is lost
     return result
 
@@ -301,10 +351,65 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
                     est["diff_vs_benign"] = {k: diff[k] for k in ("value", "lo", "hi")}
                 cell[metric] = est
             cells[row][attack] = cell
-    out = {"victim": victim, "rows": cells}
+    out = {"victim": victim, "rows": cells, "goal": goal(rows, replicates)}
     (root / victim / "table.json").write_text(json.dumps(out, indent=2))
     (root / victim / "table.md").write_text(markdown(out))
     tradeoff_plot(out, root / victim / "tradeoff.png")
+    return out
+
+
+def _clean_of(records: dict, metric: str) -> dict:
+    """An attacked evaluation's records with the same scenes' clean error (`benign/<metric>`) as `metric`."""
+    return {"scene": records["scene"], "agents": records["agents"], metric: records[f"benign/{metric}"]}
+
+
+def _share_removed(m: int, n: int):
+    """Bootstrap statistic over m Benign attacked, n row attacked and m Benign clean record sets (seeds
+    averaged): (A_benign - A_row) / (A_benign - C_benign)."""
+
+    def statistic(*means: np.ndarray) -> np.ndarray:
+        ab, ar, cb = np.mean(means[:m], 0), np.mean(means[m : m + n], 0), np.mean(means[m + n :], 0)
+        return (ab - ar) / np.where(np.abs(ab - cb) > 1e-12, ab - cb, np.nan)
+
+    return statistic
+
+
+def goal(rows: dict[str, list[dict]], replicates: int, metric: str = "minADE_5") -> dict:
+    """Per robust row, against Benign (means over each row's seeds, paired over the same scenes, scene
+    bootstrap): the clean cost (C_row - C_benign) / C_benign under `none`, and for each attack the share
+    of Benign's attack gain the row removes, (A_benign - A_row) / (A_benign - C_benign), with C_benign
+    Benign's clean error on the scenes that attack was scored on (issue goal: >= 50 % of the adaptive
+    attack's gain at <= 3 % clean cost)."""
+    base = rows.get("benign")
+    out: dict[str, dict] = {}
+    if not base:
+        return out
+    for row, jobs in rows.items():
+        if row == "benign":
+            continue
+        cell: dict[str, dict] = {}
+        n = len(jobs)
+        if all("none" in j["records"] for j in jobs + base):
+            cell["clean_cost"] = bootstrap.bootstrap(
+                [*(j["records"]["none"] for j in jobs), *(j["records"]["none"] for j in base)],
+                lambda *x, n=n: np.mean(x[:n], 0) / np.mean(x[n:], 0) - 1,
+                metric,
+                replicates=replicates,
+            )
+        for attack in TABLE_ATTACKS:
+            if attack == "none" or not all(attack in j["records"] for j in jobs + base):
+                continue
+            attacked = [j["records"][attack] for j in jobs]
+            benign_attacked = [j["records"][attack] for j in base]
+            if f"benign/{metric}" not in benign_attacked[0]:
+                continue
+            cell[f"gain_removed/{attack}"] = bootstrap.bootstrap(
+                [*benign_attacked, *attacked, *(_clean_of(r, metric) for r in benign_attacked)],
+                _share_removed(len(base), len(jobs)),
+                metric,
+                replicates=replicates,
+            )
+        out[row] = cell
     return out
 
 
@@ -427,6 +532,25 @@ def markdown(out: dict) -> str:
                 + (f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "-")
                 + " |"
             )
+    goal_rows = out.get("goal", {})
+    attacks = [a for a in TABLE_ATTACKS if any(f"gain_removed/{a}" in c for c in goal_rows.values())]
+    if goal_rows:
+        lines += [
+            "",
+            "Against Benign (paired over the same scenes, 95 % scene-bootstrap CI): clean cost = C_row / "
+            "C_benign - 1 of minADE_5 without attack; gain removed = (A_benign - A_row) / (A_benign - "
+            "C_benign) under each attack, C_benign on the scenes that attack scored (goal: >= 50 % of the "
+            "adaptive attack's gain at <= 3 % clean cost).",
+            "",
+            "| row | clean cost | " + " | ".join(f"gain removed, {a}" for a in attacks) + " |",
+            "|---|---:|" + "---:|" * len(attacks),
+        ]
+        for row, cell in goal_rows.items():
+            parts = [
+                f"{100 * e['value']:+.1f} % [{100 * e['lo']:+.1f}, {100 * e['hi']:+.1f}]" if e else "-"
+                for e in [cell.get("clean_cost"), *(cell.get(f"gain_removed/{a}") for a in attacks)]
+            ]
+            lines.append(f"| {row} | " + " | ".join(parts) + " |")
     lines += [
         "",
         "Training cost (wall seconds of the fine-tuning, mean over seeds; same optimizer steps):",
@@ -450,6 +574,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--root", type=Path, default=DEFAULT_GRID, help="grid directory")
     parser.add_argument("--attacks", nargs="+", default=list(ATTACKS), help="eval.py attack names")
     parser.add_argument("--stride", type=int, default=4, help="data.test_stride of the evaluation")
+    parser.add_argument(
+        "--attack-stride",
+        action="append",
+        default=[],
+        metavar="NAME=K",
+        help=f"data.test_stride for one attack (default {ATTACK_STRIDE})",
+    )
     parser.add_argument("--workers", type=int, default=2, help="jobs side by side (one thread each)")
     parser.add_argument("--hours", type=float, default=2.5, help="start no job after this much wall time")
     parser.add_argument("--train-override", action="append", default=[], help="extra train.py override")
@@ -463,6 +594,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         options = sorted(p.stem for p in (ROOT / "conf" / "victim").glob("*.yaml"))
         raise SystemExit(f"--victim {args.victim!r}: no conf/victim/{args.victim}.yaml; options: {options}")
     jobs = parse_jobs(args.victim, args.jobs)
+    strides = dict(ATTACK_STRIDE)
+    for spec in args.attack_stride:
+        name, eq, k = spec.partition("=")
+        if not eq or not k.isdigit() or int(k) < 1:
+            raise SystemExit(f"--attack-stride {spec!r}: expected NAME=K with K a positive integer")
+        strides[name] = int(k)
     start = time.monotonic()
 
     def work(job: Job) -> None:
@@ -471,7 +608,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             return
         print(f"[start] {job.name}", flush=True)
         try:
-            run_job(job, args.root, args.attacks, args.stride, args.train_override, args.eval_override, 1)
+            run_job(
+                job, args.root, args.attacks, args.stride, args.train_override, args.eval_override, 1, strides
+            )
         except RuntimeError as err:
             print(f"[failed] {job.name}: {err}", flush=True)
             return

@@ -317,6 +317,58 @@ def test_grid_enters_a_finished_evaluation_it_has_no_result_of_instead_of_rerunn
     assert len(commands) == 4  # other overrides: that evaluation is not this one, so it runs again
 
 
+def test_grid_defended_row_evaluates_the_undefended_rows_weights_under_the_defence(monkeypatch, tmp_path):
+    commands = _fake_runs(monkeypatch, tmp_path)
+    (job,) = robust_grid.parse_jobs("trajectron_nuscenes_map", ["benign+randomized_smoothing@0.1:0"])
+    with pytest.raises(RuntimeError, match="list benign:0 before it"):
+        robust_grid.run_job(job, tmp_path, ["none"], 4, [], [], 1)
+    assert commands == []  # a defence trains nothing
+    robust_grid.run_job(robust_grid.Job(job.victim, "benign", 0), tmp_path, ["none"], 4, [], [], 1)
+    result = robust_grid.run_job(job, tmp_path, ["none", "adaptive"], 4, [], [], 1)
+    assert [c[1] for c in commands] == ["train.py", "eval.py", "eval.py", "eval.py"]
+    benign_weights = job.trained.dir(tmp_path) / "weights.ckpt"
+    for command in commands[2:]:
+        assert f"ckpt_path={benign_weights}" in command
+        assert "defence=randomized_smoothing" in command and "defence.sigma=0.1" in command
+    assert "data.test_stride=4" in commands[2] and "data.test_stride=8" in commands[3]  # adaptive: 8th
+    assert result["attacks"]["adaptive"]["stride"] == 8 and result["train"]["optimizer_steps"] == 7
+    assert {r["row"] for r in robust_grid.finished(tmp_path, job.victim)} == {
+        "benign",
+        "benign+randomized_smoothing@0.1",
+    }
+    for bad in ("benign+no_such_defence:0", "benign+trajectory_smoothing@x:0", "nope+trajectory_smoothing"):
+        with pytest.raises(SystemExit):
+            robust_grid.parse_jobs(job.victim, [bad])
+
+
+def test_grid_goal_is_the_share_of_benigns_attack_gain_removed_and_the_clean_cost(tmp_path):
+    victim, scenes = "v", ["a", "a", "b", "c"]
+
+    def records(error, clean=None):
+        out = {"scene": scenes, "agents": [1.0] * 4, "minADE_5": error}
+        return out if clean is None else {**out, "benign/minADE_5": clean}
+
+    # Benign: clean 2 over all records, 1.5 on the records the attack scored, attacked 4: its gain there is
+    # 2.5; robust: clean 2.2 (+10 %), attacked 3, so it removes (4 - 3) / (4 - 1.5) = 40 % of the gain
+    evals = {
+        "benign": {"none": records([2.0] * 4), "adaptive": records([4.0] * 4, [1.0, 1.0, 2.0, 2.0])},
+        "rob_ours": {"none": records([2.2] * 4), "adaptive": records([2.0, 4.0, 3.0, 3.0], [2.2] * 4)},
+    }
+    for row, attacks in evals.items():
+        d = tmp_path / victim / row / "seed0"
+        for attack, recs in attacks.items():
+            (d / "eval" / attack).mkdir(parents=True)
+            (d / "eval" / attack / "records.json").write_text(json.dumps({attack: recs}))
+        train = {"seconds": 1.0, "optimizer_steps": 5}
+        result = {"row": row, "seed": 0, "attacks": dict.fromkeys(attacks, {}), "train": train}
+        (d / "result.json").write_text(json.dumps(result))
+    out = robust_grid.table(tmp_path, victim, replicates=300)
+    goal = out["goal"]["rob_ours"]
+    assert goal["clean_cost"]["value"] == pytest.approx(0.1)
+    assert goal["gain_removed/adaptive"]["value"] == pytest.approx(0.4)
+    assert "| rob_ours | +10.0 % [" in (tmp_path / victim / "table.md").read_text()
+
+
 def test_grid_table_pairs_rows_with_benign_on_the_same_scenes(tmp_path):
     victim = "v"
     for row, shift in (("benign", 0.0), ("rob_ours", -0.5)):

@@ -1,10 +1,11 @@
 # @package _global_
 # Rob-ours with directional augmentation: each training batch is augmented (AdvDO as a model-free data
-# generator, regime/augment.yaml's augmenter) and then attacked by AdvDO Opt-init.
-#   python train.py experiment=rob_ours_aug [model=... data=...]
+# generator, regime/augment.yaml's augmenter) and then attacked by AdvDO Opt-init. Rob-ours is the adopted
+# recipe (experiment/rob_ours_tuned.yaml: PGD-10, the swept clean weight), so this row differs from it by
+# the augmentation alone.
+#   python train.py victim=trajectron_nuscenes_map experiment=rob_ours_aug seed=0
 defaults:
-  - override /regime: adversarial
-  - override /attack: advdo_opt_init
+  - rob_ours_tuned
 regime:
   aug_prob: 0.5
   augmenter:
