@@ -36,7 +36,9 @@ class Adaptive:
 
     candidates: {name: {"attack": attack, "restarts": R}}: restart 0 is the attack as configured but from
     the original input, restarts 1 .. R - 1 copies with `random_start` (required then); every run gets
-    its own derived seed. selection_draws: latent draws averaged to score each candidate.
+    its own derived seed. selection_draws: latent draws averaged to score each candidate. steps: if given,
+    the PGD steps of every gradient candidate (those configured with steps > 0; the random search keeps
+    0), e.g. 30 for the paper's budget, where 100 steps gained nothing (docs/eval.md).
     """
 
     def __init__(
@@ -45,11 +47,14 @@ class Adaptive:
         selection_draws: int = 2,
         num_samples: int | None = None,
         seed: int = 0,
+        steps: int | None = None,
     ) -> None:
         if not candidates:
             raise ValueError("attack.candidates must name at least one attack")
         if selection_draws < 1:
             raise ValueError(f"attack.selection_draws must be >= 1, got {selection_draws}")
+        if steps is not None and steps < 1:
+            raise ValueError(f"attack.steps must be >= 1 (or null: each candidate's own), got {steps}")
         self.runs: list[tuple[str, object]] = []
         for name, spec in candidates.items():
             attack, restarts = spec["attack"], int(spec.get("restarts", 1))
@@ -66,6 +71,8 @@ class Adaptive:
                 run = copy.copy(attack)
                 if r == 0 and hasattr(run, "random_start"):
                     run.random_start = None  # restart 0 starts from the original
+                if steps is not None and getattr(run, "steps", 0) > 0:
+                    run.steps = steps
                 if hasattr(run, "seed"):  # 63-bit derived seeds: never the evaluation's seed + batch index
                     run.seed = derive_seed(seed, RESTART, len(self.runs), r)
                 self.runs.append((f"{name}/{r}", run))

@@ -160,5 +160,8 @@ def test_adaptive_config_builds_the_documented_candidates():
     assert modes.count(("opt_init", 100, True, 1)) == 3 and modes.count(("opt_end", 100, True, 1)) == 3
     assert ("opt_init", 100, False, 4) in modes
     assert modes.count(("opt_init", 0, True, 1)) == 8 and len(modes) == 18  # the random search
+    cfg = compose_config("eval", ["attack=adaptive", "attack.steps=30"])
+    steps = [run.steps for _, run in instantiate(cfg.attack, _convert_="all").runs]
+    assert steps.count(30) == 9 and steps.count(0) == 9  # the random search stays gradient-free
     with pytest.raises(ValueError, match="needs attack.random_start"):
         Adaptive({"x": {"attack": AdvDO(), "restarts": 2}})

@@ -5,6 +5,7 @@
 # random search), about 40 30-step attacks; use eval.max_batches for a fixed subset.
 _target_: advdo.adaptive.Adaptive
 selection_draws: 2   # latent draws averaged to score each candidate
+steps: null          # a number: the PGD steps of every gradient candidate (adaptive@30 in benchmarks.robust_grid)
 num_samples: ${data.num_samples}
 seed: 0
 candidates:
