@@ -59,7 +59,7 @@ class RasterMap:
         if stale or (cached.is_inference() and not torch.is_inference_mode_enabled()):
             cached = self.image.to(dtype)
             if self.image.dtype == torch.uint8:
-                cached = cached / 255.0
+                cached.div_(255.0)  # in place: the float copy is 100-300 MB for 32 nuScenes scenes
             object.__setattr__(self, "_float_image", cached)  # a cache, not a field: frozen stays true
         return cached
 
