@@ -184,7 +184,9 @@ def test_gain_removed_is_the_share_of_the_attack_gain():
 # ---- victim x row job selection ----
 
 
-@pytest.mark.parametrize("row", ["benign", "rob_ours", "rob_ours_fast", "rob_ours_tuned", "robusttraj"])
+@pytest.mark.parametrize(
+    "row", ["benign", "rob_ours", "rob_ours_fast", "rob_ours_tuned", "rob_ours_aug", "robusttraj"]
+)
 def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_regime(row):
     cfg = compose_config("train", ["victim=trajectron_nuscenes_map", f"experiment={row}"])
     assert cfg.model._target_ == "models.trajectron.Trajectron" and list(cfg.model.node_types) == ["VEHICLE"]
@@ -197,8 +199,9 @@ def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_re
     if row == "rob_ours_fast":
         assert cfg.regime.attack_steps == 1 and list(cfg.attack.random_start) == [1.0, 0.05]
         assert cfg.attack.acc_step == pytest.approx(1.0)
-    if row == "rob_ours_tuned":  # the sweep's clean weight on the paper's PGD-10 training attack
+    if row in ("rob_ours_tuned", "rob_ours_aug"):  # the sweep's clean weight on the paper's PGD-10
         assert cfg.regime.clean_weight == pytest.approx(0.79) and cfg.regime.attack_steps == 10
+        assert (cfg.regime.augmenter is not None) == (row == "rob_ours_aug")  # aug: the only difference
     elif row != "robusttraj":
         assert cfg.get("regime").get("clean_weight", 0.0) == 0.0
 
@@ -214,6 +217,20 @@ def test_victim_builds_the_architecture_of_its_release(victim):
     stored = load_checkpoint(cfg.init_ckpt, key="init_ckpt")["hyper_parameters"]["model_config"]
     mine = OmegaConf.to_container(cfg.model, resolve=True)
     assert {k: v for k, v in mine.items() if k in stored} == stored
+
+
+def test_the_joint_agentformer_victim_differs_from_the_qnet_only_one_in_what_it_trains_alone():
+    from omegaconf import OmegaConf
+
+    configs = [
+        OmegaConf.to_container(compose_config("train", [f"victim={v}", "experiment=benign"]))
+        for v in ("agentformer_small_dlow_nuscenes_map", "agentformer_small_dlow_nuscenes_map_joint")
+    ]
+    qnet, joint = configs
+    assert not qnet["model"]["finetune_predictor"] and joint["model"]["finetune_predictor"]
+    for cfg in configs:
+        del cfg["model"]["finetune_predictor"], cfg["victim"], cfg["tags"]
+    assert qnet == joint
 
 
 def test_two_experiment_overrides_keep_only_the_last_which_is_why_victims_exist():
