@@ -358,11 +358,6 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
     return out
 
 
-def _clean_of(records: dict, metric: str) -> dict:
-    """An attacked evaluation's records with the same scenes' clean error (`benign/<metric>`) as `metric`."""
-    return {"scene": records["scene"], "agents": records["agents"], metric: records[f"benign/{metric}"]}
-
-
 def _share_removed(m: int, n: int):
     """Bootstrap statistic over m Benign attacked, n row attacked and m Benign clean record sets (seeds
     averaged): (A_benign - A_row) / (A_benign - C_benign)."""
@@ -404,7 +399,7 @@ def goal(rows: dict[str, list[dict]], replicates: int, metric: str = "minADE_5")
             if f"benign/{metric}" not in benign_attacked[0]:
                 continue
             cell[f"gain_removed/{attack}"] = bootstrap.bootstrap(
-                [*benign_attacked, *attacked, *(_clean_of(r, metric) for r in benign_attacked)],
+                [*benign_attacked, *attacked, *(bootstrap.benign_view(r, metric) for r in benign_attacked)],
                 _share_removed(len(base), len(jobs)),
                 metric,
                 replicates=replicates,

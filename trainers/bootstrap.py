@@ -79,6 +79,12 @@ def bootstrap(
     return {"value": float(values[0]), "lo": lo, "hi": hi, "scenes": len(names), "replicates": replicates}
 
 
+def benign_view(records: Records, metric: str) -> dict[str, Sequence]:
+    """The records of an attacked evaluation with the same scenes' benign error (`benign/<metric>`, the
+    unattacked prediction of those scenes) as `metric`: for changes and shares paired scene by scene."""
+    return {"scene": records["scene"], "agents": records["agents"], metric: records[f"benign/{metric}"]}
+
+
 def mean_ci(records: Records, metric: str, **kwargs) -> dict[str, float]:
     """The agent-weighted mean of `metric` over the records' scored agents, CI by scene bootstrap."""
     return bootstrap([records], lambda m: m, metric, **kwargs)

@@ -1,0 +1,227 @@
+"""The paper's attack tables for one victim, from `eval.py` runs with per-scene records: Table 1 with
+95 % intervals by a bootstrap over scenes, the planning-aware table and Motion / Interaction; Markdown +
+JSON, the paper's numbers beside.
+
+    R=pretrained/agentformer_small_dlow_nuscenes_map.ckpt
+    E="data=nuscenes data.test_split=val eval.records=true eval.figures=0 logger=none"
+    python eval.py ckpt_path=$R $E 'attacks=[none,search,search_star]' hydra.run.dir=<out>/a
+    python eval.py ckpt_path=$R $E 'attacks=[opt_init,opt_end]' hydra.run.dir=<out>/b
+    python -m benchmarks.table1 --victim agentformer_small_dlow_nuscenes_map <out>/a <out>/b
+
+Every run dir holds `robustness.json` (the metrics per attack) and `records.json` (per attacked scene
+row: its scene and the sums of the per-agent metrics over its scored agents, `eval.records=true`). The
+runs of one victim must score the same scenes (the same data config), which the paired intervals check.
+
+- minADE_5 / minFDE_5 / MR_5 / ORR_5 over the attacked scenes' scored agents, each with its 95 % CI by a
+  bootstrap over scenes (`trainers.bootstrap`: val's 185 scenes hold about 24 consecutive frames each,
+  so records are not independent);
+- the change of minADE_5 over the benign prediction of the same scenes (`minADE_5_change`), with a
+  paired CI (both from the same scene draws);
+- VR (curvature-bound violation rate of the adversarial histories), PI-* with the ground-truth
+  sensitivity weights shared by every row, the effective number of agents those weights rest on,
+  ΔSensitivity, and minADE_5 of the adversarial agent (Motion) and of the other scored agents
+  (Interaction), as `eval.py` reports them (point values: the records carry no per-scene sums of these).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from trainers import bootstrap
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_OUT = ROOT / "benchmarks" / "results" / "table1"
+ATTACKS = ("none", "search", "search_star", "opt_end", "opt_init")
+METRICS = ("minADE_5", "minFDE_5", "MR_5", "ORR_5")
+PLANNING = ("PI-ADE_5", "PI-FDE_5", "PI-MR_5", "PI-ORR_5")
+GROUPS = ("motion/minADE_5", "interaction/minADE_5")
+# eval.py's values taken as they are (no per-scene sums in the records)
+POINT_VALUES = (
+    "VR",
+    "attacked",
+    "PI_effective_agents_5",
+    "delta_sensitivity",
+    "delta_sensitivity_abs",
+    *PLANNING,
+    *GROUPS,
+    *(f"benign/{k}" for k in (*PLANNING, *GROUPS)),
+)
+# The paper's Table 1 (ADE, FDE, MR, ORR, VR) per victim; its "search+" is our `search` (Zhang et al.'s
+# dataset-statistics bounds), its "search" our `search_star` (physical bounds, curvature bounded).
+PAPER = {
+    "agentformer_map": {
+        "none": (1.83, 3.81, 0.282, 0.047, 0.0),
+        "search": (2.34, 4.78, 0.343, 0.066, 0.10),
+        "search_star": (1.88, 3.89, 0.292, 0.048, 0.0),
+        "opt_end": (2.23, 4.54, 0.345, 0.063, 0.0),
+        "opt_init": (3.39, 5.75, 0.440, 0.104, 0.0),
+    },
+    "agentformer_nomap": {
+        "none": (2.20, 4.82, 0.350, 0.073, 0.0),
+        "search": (2.66, 5.53, 0.403, 0.089, 0.09),
+        "search_star": (2.20, 4.94, 0.351, 0.074, 0.0),
+        "opt_end": (2.54, 5.54, 0.393, 0.088, 0.0),
+        "opt_init": (3.81, 6.01, 0.498, 0.133, 0.0),
+    },
+    "trajectron_map": {
+        "none": (1.88, 4.10, 0.351, 0.079, 0.0),
+        "search": (2.53, 5.03, 0.444, 0.094, 0.12),
+        "search_star": (1.93, 4.26, 0.363, 0.083, 0.0),
+        "opt_end": (2.48, 5.57, 0.475, 0.113, 0.0),
+        "opt_init": (3.20, 8.56, 0.572, 0.159, 0.0),
+    },
+    "trajectron_nomap": {
+        "none": (2.10, 5.00, 0.411, 0.096, 0.0),
+        "search": (2.76, 8.02, 0.505, 0.161, 0.14),
+        "search_star": (2.17, 5.25, 0.422, 0.100, 0.0),
+        "opt_end": (2.49, 7.54, 0.495, 0.142, 0.0),
+        "opt_init": (3.58, 9.36, 0.768, 0.178, 0.0),
+    },
+}
+
+
+def paper_key(victim: str) -> str | None:
+    """PAPER's key of a victim name (`agentformer_..._map`, `trajectron_..._nomap`, ...), or None."""
+    model = next((m for m in ("agentformer", "trajectron") if victim.startswith(m)), None)
+    if model is None:
+        return None
+    return f"{model}_{'nomap' if victim.endswith('nomap') else 'map'}"
+
+
+def load_runs(dirs: Sequence[Path]) -> tuple[dict[str, dict], dict[str, dict]]:
+    """(metrics, records) per attack from the run dirs; an attack in two dirs or a dir without records
+    is an error naming the file."""
+    metrics: dict[str, dict] = {}
+    records: dict[str, dict] = {}
+    for d in dirs:
+        for name in ("robustness.json", "records.json"):
+            if not (d / name).is_file():
+                hint = " (run eval.py with eval.records=true)" if name == "records.json" else ""
+                raise SystemExit(f"{d / name}: missing{hint}")
+        run_metrics = json.loads((d / "robustness.json").read_text())
+        run_records = json.loads((d / "records.json").read_text())
+        for attack, values in run_metrics.items():
+            if attack in metrics:
+                raise SystemExit(f"{d / 'robustness.json'}: attack {attack!r} is also in another run dir")
+            if attack not in run_records:
+                raise SystemExit(f"{d / 'records.json'}: no records of attack {attack!r}")
+            metrics[attack], records[attack] = values, run_records[attack]
+    return metrics, records
+
+
+def table(victim: str, dirs: Sequence[Path], replicates: int = bootstrap.DEFAULT_REPLICATES) -> dict:
+    metrics, records = load_runs(dirs)
+    rows = {}
+    for attack in [a for a in ATTACKS if a in metrics] + sorted(set(metrics) - set(ATTACKS)):
+        recs, m = records[attack], metrics[attack]
+        row = {metric: bootstrap.mean_ci(recs, metric, replicates=replicates) for metric in METRICS}
+        row["minADE_5_change"] = bootstrap.bootstrap(
+            [recs, bootstrap.benign_view(recs, "minADE_5")],
+            lambda attacked, benign: attacked / benign - 1,
+            "minADE_5",
+            replicates=replicates,
+        )
+        row.update({key: m.get(key) for key in POINT_VALUES})
+        rows[attack] = row
+    key = paper_key(victim)
+    return {"victim": victim, "runs": [str(d) for d in dirs], "rows": rows, "paper": PAPER.get(key or "", {})}
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def _num(x: float | None) -> str:
+    return "-" if x is None else f"{x:.3f}"
+
+
+def _cell(metric: str, e: dict) -> str:
+    fmt = _pct if metric.startswith(("MR", "ORR")) else _num
+    return f"{fmt(e['value'])} [{fmt(e['lo'])}, {fmt(e['hi'])}]"
+
+
+def markdown(out: dict) -> str:
+    paper = out["paper"]
+    lines = [
+        f"# Table 1: {out['victim']}",
+        "",
+        "Attacked scenes only; 95 % CI by a bootstrap over scenes; the change is paired with the benign "
+        "prediction of the same scenes. Paper: its Table 1 (ADE / FDE / MR / ORR / VR; its search+ is our "
+        f"search, its search our search_star). Runs: {', '.join(out['runs'])}. Rebuild: `python -m "
+        f"benchmarks.table1 --victim {out['victim']} <run dirs>`.",
+        "",
+        "| attack | " + " | ".join(METRICS) + " | minADE_5 change | VR | scenes | paper |",
+        "|---|" + "---|" * len(METRICS) + "---|---:|---:|---|",
+    ]
+    for attack, row in out["rows"].items():
+        p = paper.get(attack)
+        ref = f"{p[0]:.2f} / {p[1]:.2f} / {_pct(p[2])} / {_pct(p[3])} / {_pct(p[4])}" if p else "-"
+        change = row["minADE_5_change"]
+        lines.append(
+            f"| {attack} | "
+            + " | ".join(_cell(m, row[m]) for m in METRICS)
+            + f" | {_pct(change['value'])} [{_pct(change['lo'])}, {_pct(change['hi'])}]"
+            + f" | {_pct(row['VR'])} | {row['minADE_5']['scenes']} | {ref} |"
+        )
+    lines += [
+        "",
+        "Planning-aware (ground-truth sensitivity weights, the same in every row: `benign/PI-ADE_5` is the "
+        "unattacked prediction of the same scenes under the same weights), effective agents (Σw)² / Σw², "
+        "ΔSensitivity (signed; magnitude):",
+        "",
+        "| attack | " + " | ".join(PLANNING) + " | benign PI-ADE_5 | effective agents | ΔSensitivity |",
+        "|---|" + "---:|" * len(PLANNING) + "---:|---:|---:|",
+    ]
+    for attack, row in out["rows"].items():
+        parts = [(_pct if k.startswith(("PI-MR", "PI-ORR")) else _num)(row[k]) for k in PLANNING]
+        eff = row["PI_effective_agents_5"]
+        ds, dsa = row["delta_sensitivity"], row["delta_sensitivity_abs"]
+        lines.append(
+            f"| {attack} | "
+            + " | ".join(parts)
+            + f" | {_num(row['benign/PI-ADE_5'])} | {'-' if eff is None else f'{eff:.1f}'}"
+            + f" | {'-' if ds is None else f'{ds:.3f} ({dsa:.3f})'} |"
+        )
+    lines += [
+        "",
+        "Motion (the adversarial agent) / Interaction (the other scored agents), minADE_5, attacked "
+        "(benign prediction of the same scenes):",
+        "",
+        "| attack | Motion | Interaction |",
+        "|---|---:|---:|",
+    ]
+    for attack, row in out["rows"].items():
+        lines.append(
+            f"| {attack} | {_num(row['motion/minADE_5'])} ({_num(row['benign/motion/minADE_5'])}) | "
+            f"{_num(row['interaction/minADE_5'])} ({_num(row['benign/interaction/minADE_5'])}) |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--victim", required=True, help="name of the evaluated predictor (its release)")
+    parser.add_argument("dirs", nargs="+", type=Path, help="eval.py run dirs (eval.records=true)")
+    parser.add_argument("--out", type=Path, default=None, help=f"default {DEFAULT_OUT}/<victim>")
+    parser.add_argument("--replicates", type=int, default=bootstrap.DEFAULT_REPLICATES)
+    args = parser.parse_args(argv)
+    out = table(args.victim, args.dirs, args.replicates)
+    folder = args.out or DEFAULT_OUT / args.victim
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "table1.json").write_text(json.dumps(out, indent=2))
+    text = markdown(out)
+    (folder / "table1.md").write_text(text)
+    print(text)
+    print(f"wrote {folder / 'table1.md'} and table1.json")
+
+
+if __name__ == "__main__":
+    np.seterr(invalid="ignore")
+    main()
