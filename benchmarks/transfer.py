@@ -21,6 +21,9 @@ Per metric m (minADE_K, minFDE_K, MR_K, ORR_K):
 - `transfer_rate_ci[m][i][j]` / `increase_ci[m][i][j]`: 95 % bootstrap CIs over nuScenes scenes
   (`trainers.bootstrap`; the four means of a rate, attacked and clean on target and source, share the
   replicate weights, so it is a paired interval).
+- `weak_sources[m]`: sources whose white-box increase is below MIN_WHITE_BOX_INCREASE (5 %; the lower
+  end of its CI where known): their rates divide by almost nothing, so transfer.md marks them † and the
+  heatmaps print n/m instead of a rate (the increases stay).
 The violation rate uses `eval.bounds`, as `eval.py` does.
 Writes transfer.json (every cell's full metrics too), transfer.md and one heatmap per metric
 (transfer_<metric>.png: rows source, columns target, cells the transfer rate, the increase in brackets).
@@ -175,12 +178,29 @@ def rate_intervals(records: dict, key: str, seed: int = 0) -> tuple[dict, dict]:
     return inc_ci, rate_ci
 
 
+# a transfer rate divides by the source's white-box increase: below this (the lower end of its CI where
+# there is one) the ratio means nothing, and the source's row is marked
+MIN_WHITE_BOX_INCREASE = 0.05
+
+
+def weak_sources(increase: dict, increase_ci: dict, threshold: float = MIN_WHITE_BOX_INCREASE) -> list[str]:
+    """Sources whose own (white-box) increase is below `threshold`, judged on its CI's lower end when the
+    CI is known: their transfer rates are ratios to a near-zero number."""
+    weak = []
+    for s, row in increase.items():
+        ci = increase_ci.get(s, {}).get(s)
+        if (ci["lo"] if ci else row[s]) < threshold or row[s] != row[s]:
+            weak.append(s)
+    return weak
+
+
 def summarise(
     attack: str, models: dict, cells: dict, seconds: dict, k: int, records: dict | None = None
 ) -> dict:
     """increase / transfer_rate matrices (rows: the sources in `cells`) from the cells' metrics, with
-    their bootstrap CIs where the cells' per-scene `records` are given."""
-    increase, rate, increase_ci, rate_ci = {}, {}, {}, {}
+    their bootstrap CIs where the cells' per-scene `records` are given, and per metric the sources whose
+    rates mean nothing (`weak_sources`)."""
+    increase, rate, increase_ci, rate_ci, weak = {}, {}, {}, {}, {}
     for metric in METRICS:
         key = f"{metric}_{k}"
         if not all(key in c for row in cells.values() for c in row.values()):
@@ -192,6 +212,7 @@ def summarise(
         rate[key] = {s: {t: _ratio(inc[s][t], inc[s][s]) for t in row} for s, row in inc.items()}
         if records:
             increase_ci[key], rate_ci[key] = rate_intervals(records, key)
+        weak[key] = weak_sources(inc, increase_ci.get(key, {}))
     return {
         "attack": attack,
         "models": models,
@@ -200,6 +221,7 @@ def summarise(
         "transfer_rate": rate,
         "increase_ci": increase_ci,
         "transfer_rate_ci": rate_ci,
+        "weak_sources": weak,
         "attack_seconds": seconds,
         "cells": cells,
         "records": records or {},
@@ -240,20 +262,23 @@ def markdown(result: dict) -> str:
         f"# Transfer of {result['attack']} (rows: source, columns: target)",
         "",
         "Cells: transfer rate (increase on the target / white-box increase on the source) [95 % bootstrap "
-        "CI over scenes, paired]; in brackets the relative error increase on the target.",
+        "CI over scenes, paired]; in brackets the relative error increase on the target. † marks a "
+        f"source whose white-box increase is below {100 * MIN_WHITE_BOX_INCREASE:.0f} % (the lower end of "
+        "its CI): its rates divide by almost nothing and mean nothing; read its increases instead.",
     ]
     for key, rates in result["transfer_rate"].items():
+        weak = set(result.get("weak_sources", {}).get(key, []))
         lines += ["", f"## {key}", "", "| source \\ target | " + " | ".join(names) + " |"]
         lines.append("|---|" + "---:|" * len(names))
         for s in sources:
             cis = result.get("transfer_rate_ci", {}).get(key, {}).get(s, {})
             row = [
-                f"{rates[s][t]:.2f}"
+                f"{rates[s][t]:.2f}{'†' if s in weak else ''}"
                 + (f" [{cis[t]['lo']:.2f}, {cis[t]['hi']:.2f}]" if t in cis else "")
                 + f" ({100 * result['increase'][key][s][t]:+.1f} %)"
                 for t in names
             ]
-            lines.append(f"| {s} | " + " | ".join(row) + " |")
+            lines.append(f"| {s}{' †' if s in weak else ''} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -266,20 +291,21 @@ def heatmaps(result: dict, out: Path) -> list[Path]:
         image = ax.imshow(
             values.numpy(), cmap="viridis", vmin=0.0, vmax=max(1.0, float(values.nan_to_num().max()))
         )
+        weak = set(result.get("weak_sources", {}).get(key, []))
         for i, s in enumerate(sources):
             for j, t in enumerate(names):
                 inc = 100 * result["increase"][key][s][t]
                 ax.text(
                     j,
                     i,
-                    f"{rates[s][t]:.2f}\n({inc:+.0f} %)",
+                    f"{'n/m' if s in weak else f'{rates[s][t]:.2f}'}\n({inc:+.0f} %)",
                     ha="center",
                     va="center",
                     color="w",
                     fontsize=8,
                 )
         ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
-        ax.set_yticks(range(len(sources)), sources, fontsize=8)
+        ax.set_yticks(range(len(sources)), [f"{s} †" if s in weak else s for s in sources], fontsize=8)
         ax.set_xlabel("target")
         ax.set_ylabel("source")
         ax.set_title(f"{result['attack']}: transfer rate, {key}", fontsize=9)

@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 
-from benchmarks.transfer import CachedTransfer, heatmaps, markdown, transfer
+from benchmarks.transfer import CachedTransfer, heatmaps, markdown, summarise, transfer, weak_sources
 from eval import evaluate
 from tests.helpers import compose_config
 from train import train
@@ -178,3 +178,22 @@ def test_rows_split_over_processes_merge_into_the_whole_matrix(checkpoints, tmp_
         key = "minADE_5"
         for s, row in whole[kind][key].items():
             assert merged[kind][key][s] == pytest.approx(row)
+
+
+def test_a_source_with_a_negligible_white_box_increase_is_marked_not_rated(tmp_path):
+    def cell(attacked, clean):
+        return {"minADE_5": attacked, "benign/minADE_5": clean}
+
+    cells = {  # a: +30 % white box; b: +2 % white box (its rates would be 5x the target's increase)
+        "a": {"a": cell(2.6, 2.0), "b": cell(2.2, 2.0)},
+        "b": {"a": cell(2.2, 2.0), "b": cell(2.04, 2.0)},
+    }
+    out = summarise("opt_init", {"a": "a.ckpt", "b": "b.ckpt"}, cells, {}, 5)
+    assert out["weak_sources"]["minADE_5"] == ["b"]
+    assert out["transfer_rate"]["minADE_5"]["b"]["a"] == pytest.approx(5.0)  # the meaningless ratio
+    text = markdown(out)
+    assert "| b † |" in text and "| a |" in text
+    heatmaps(out, tmp_path)
+    # with a CI the lower end decides: a point estimate of +30 % whose CI reaches +1 % is weak too
+    inc = out["increase"]["minADE_5"]
+    assert weak_sources(inc, {"a": {"a": {"lo": 0.01}}, "b": {"b": {"lo": 0.06}}}) == ["a"]
