@@ -338,7 +338,7 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
                 per_seed = [float(np.sum(r[metric]) / max(np.sum(r["agents"]), 1)) for r in recs]
                 est["seed_sd"] = float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else None
                 est["per_seed"] = per_seed
-                base = rows.get("benign")
+                base = benign_of(rows, row)
                 if base and row != "benign" and all(attack in j["records"] for j in base):
                     brecs = [j["records"][attack] for j in base]
                     n = len(recs)
@@ -358,6 +358,18 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
     return out
 
 
+def benign_of(rows: dict[str, list[dict]], row: str) -> list[dict]:
+    """The Benign jobs `row` is compared with: every Benign seed (training seeds are independent draws),
+    except for a defended Benign, `benign+<defence>`, which is compared with exactly the weights it wraps
+    (Benign's jobs of its seeds)."""
+    base = rows.get("benign", [])
+    if not row.startswith("benign+"):
+        return base
+    seeds = {j["seed"] for j in rows[row]}
+    same = [j for j in base if j["seed"] in seeds]
+    return same if len(same) == len(seeds) else []
+
+
 def _share_removed(m: int, n: int):
     """Bootstrap statistic over m Benign attacked, n row attacked and m Benign clean record sets (seeds
     averaged): (A_benign - A_row) / (A_benign - C_benign)."""
@@ -375,12 +387,10 @@ def goal(rows: dict[str, list[dict]], replicates: int, metric: str = "minADE_5")
     of Benign's attack gain the row removes, (A_benign - A_row) / (A_benign - C_benign), with C_benign
     Benign's clean error on the scenes that attack was scored on (issue goal: >= 50 % of the adaptive
     attack's gain at <= 3 % clean cost)."""
-    base = rows.get("benign")
     out: dict[str, dict] = {}
-    if not base:
-        return out
     for row, jobs in rows.items():
-        if row == "benign":
+        base = benign_of(rows, row)
+        if row == "benign" or not base:
             continue
         cell: dict[str, dict] = {}
         n = len(jobs)

@@ -384,6 +384,20 @@ def test_grid_goal_is_the_share_of_benigns_attack_gain_removed_and_the_clean_cos
     assert goal["clean_cost"]["value"] == pytest.approx(0.1)
     assert goal["gain_removed/adaptive"]["value"] == pytest.approx(0.4)
     assert "| rob_ours | +10.0 % [" in (tmp_path / victim / "table.md").read_text()
+    # a second Benign seed (clean 3) and a defended row of seed 1 only: that row is compared with the
+    # weights it wraps (Benign seed 1), not with the mean over Benign's seeds
+    for row, error in (("benign", 3.0), ("benign+trajectory_smoothing", 3.3)):
+        d = tmp_path / victim / row / "seed1"
+        (d / "eval" / "none").mkdir(parents=True)
+        (d / "eval" / "none" / "records.json").write_text(json.dumps({"none": records([error] * 4)}))
+        train = {"seconds": 1.0, "optimizer_steps": 5}
+        (d / "result.json").write_text(
+            json.dumps({"row": row, "seed": 1, "attacks": {"none": {}}, "train": train})
+        )
+    out = robust_grid.table(tmp_path, victim, replicates=300)
+    assert out["goal"]["benign+trajectory_smoothing"]["clean_cost"]["value"] == pytest.approx(0.1)
+    diff = out["rows"]["benign+trajectory_smoothing"]["none"]["minADE_5"]["diff_vs_benign"]["value"]
+    assert diff == pytest.approx(0.3)
 
 
 def test_grid_table_pairs_rows_with_benign_on_the_same_scenes(tmp_path):

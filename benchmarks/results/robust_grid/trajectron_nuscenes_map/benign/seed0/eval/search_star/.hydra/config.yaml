@@ -1,12 +1,10 @@
 task_name: eval
 seed: 0
-ckpt_path: /work/main/benchmarks/results/robust_grid/trajectron_nuscenes_map/benign/seed0/weights.ckpt
+ckpt_path: /work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/benign/seed0/weights.ckpt
 device: cpu
 attacks:
-- opt_init
-attack_overrides:
-  opt_init:
-    steps: 5
+- search_star
+attack_overrides: {}
 eval:
   split: test
   max_batches: null

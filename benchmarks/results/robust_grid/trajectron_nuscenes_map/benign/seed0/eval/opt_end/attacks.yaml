@@ -1,7 +1,7 @@
-opt_init:
+opt_end:
   _target_: advdo.advdo.AdvDO
-  mode: opt_init
-  steps: 5
+  mode: opt_end
+  steps: 30
   acc_step: 0.1
   curvature_step: 0.01
   alpha: 0.3
