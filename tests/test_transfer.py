@@ -97,7 +97,9 @@ def test_diagonal_equals_white_box_eval(checkpoints, tmp_path):
     diagonal = result["transfer_rate_ci"]["minADE_5"][a][a]
     assert diagonal["lo"] == pytest.approx(1.0) and diagonal["hi"] == pytest.approx(1.0)
     text = markdown(result)
-    assert "## minADE_5" in text and f"| {a} | 1.00" in text
+    # the diagonal rate is 1 (marked † when the tiny setup's white-box increase is not clearly above 5 %)
+    mark = " †" if a in result["weak_sources"]["minADE_5"] else ""
+    assert "## minADE_5" in text and f"| {a}{mark} | 1.00{mark.strip()}" in text
     paths = heatmaps(result, tmp_path)
     assert [p.name for p in paths] == [f"transfer_{k}.png" for k in result["transfer_rate"]]
     json.dumps(result)  # serialisable
