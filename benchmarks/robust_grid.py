@@ -49,6 +49,14 @@ DEFAULT_GRID = ROOT / "benchmarks" / "results" / "robust_grid"
 ATTACKS = ("none", "search_star", "opt_init", "opt_end")
 # rows of the table, in order (`name@K`: the attack with K PGD steps, e.g. the 5-step check of the pilot)
 TABLE_ATTACKS = ("none", "search_star", "opt_init", "opt_end", "adaptive", "opt_init@5")
+
+
+def in_table_order(attacks) -> list[str]:
+    """TABLE_ATTACKS first, in their order, then any other evaluated attack (e.g. adaptive@30) by name."""
+    known = [a for a in TABLE_ATTACKS if a in attacks]
+    return known + sorted(set(attacks) - set(TABLE_ATTACKS))
+
+
 TABLE_METRICS = ("minADE_5", "minFDE_5", "MR_5", "ORR_5")
 # the paper's numbers (ADE / FDE / MR / ORR), reference-notes section 8: Table C for AgentFormer with map,
 # Table 1's benign and Opt-init rows for Trajectron++ with map (the paper has no Table C for it)
@@ -401,7 +409,7 @@ def goal(rows: dict[str, list[dict]], replicates: int, metric: str = "minADE_5")
                 metric,
                 replicates=replicates,
             )
-        for attack in TABLE_ATTACKS:
+        for attack in in_table_order({a for j in jobs for a in j["records"]}):
             if attack == "none" or not all(attack in j["records"] for j in jobs + base):
                 continue
             attacked = [j["records"][attack] for j in jobs]
@@ -471,7 +479,7 @@ def compare(
         "| attack | " + " | ".join(TABLE_METRICS) + " |",
         "|---|" + "---|" * len(TABLE_METRICS),
     ]
-    for attack in TABLE_ATTACKS:
+    for attack in in_table_order({a for j in jobs[row] for a in j["records"]}):
         if not all(attack in j["records"] for j in jobs[row] + jobs[reference]):
             continue
         a = [j["records"][attack] for j in jobs[row]]
@@ -512,9 +520,7 @@ def markdown(out: dict) -> str:
         "|---|---|---|" + "---|" * len(TABLE_METRICS) + "---|---|",
     ]
     for row, cell in out["rows"].items():
-        for attack in TABLE_ATTACKS:
-            if attack not in cell:
-                continue
+        for attack in in_table_order(set(cell) - {"seeds", "train_seconds", "optimizer_steps"}):
             parts = []
             for metric in TABLE_METRICS:
                 if metric not in cell[attack]:
@@ -538,7 +544,7 @@ def markdown(out: dict) -> str:
                 + " |"
             )
     goal_rows = out.get("goal", {})
-    attacks = [a for a in TABLE_ATTACKS if any(f"gain_removed/{a}" in c for c in goal_rows.values())]
+    attacks = in_table_order({k.split("/", 1)[1] for c in goal_rows.values() for k in c if k != "clean_cost"})
     if goal_rows:
         lines += [
             "",

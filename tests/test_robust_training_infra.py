@@ -368,22 +368,24 @@ def test_grid_goal_is_the_share_of_benigns_attack_gain_removed_and_the_clean_cos
     # Benign: clean 2 over all records, 1.5 on the records the attack scored, attacked 4: its gain there is
     # 2.5; robust: clean 2.2 (+10 %), attacked 3, so it removes (4 - 3) / (4 - 1.5) = 40 % of the gain
     evals = {
-        "benign": {"none": records([2.0] * 4), "adaptive": records([4.0] * 4, [1.0, 1.0, 2.0, 2.0])},
-        "rob_ours": {"none": records([2.2] * 4), "adaptive": records([2.0, 4.0, 3.0, 3.0], [2.2] * 4)},
+        "benign": {"none": records([2.0] * 4), "adaptive@30": records([4.0] * 4, [1.0, 1.0, 2.0, 2.0])},
+        "rob_ours": {"none": records([2.2] * 4), "adaptive@30": records([2.0, 4.0, 3.0, 3.0], [2.2] * 4)},
     }
     for row, attacks in evals.items():
         d = tmp_path / victim / row / "seed0"
         for attack, recs in attacks.items():
             (d / "eval" / attack).mkdir(parents=True)
-            (d / "eval" / attack / "records.json").write_text(json.dumps({attack: recs}))
+            name = attack.partition("@")[0]  # eval.py names the row after the attack, not its steps
+            (d / "eval" / attack / "records.json").write_text(json.dumps({name: recs}))
         train = {"seconds": 1.0, "optimizer_steps": 5}
         result = {"row": row, "seed": 0, "attacks": dict.fromkeys(attacks, {}), "train": train}
         (d / "result.json").write_text(json.dumps(result))
     out = robust_grid.table(tmp_path, victim, replicates=300)
     goal = out["goal"]["rob_ours"]
     assert goal["clean_cost"]["value"] == pytest.approx(0.1)
-    assert goal["gain_removed/adaptive"]["value"] == pytest.approx(0.4)
-    assert "| rob_ours | +10.0 % [" in (tmp_path / victim / "table.md").read_text()
+    assert goal["gain_removed/adaptive@30"]["value"] == pytest.approx(0.4)
+    text = (tmp_path / victim / "table.md").read_text()
+    assert "| rob_ours | +10.0 % [" in text and "| rob_ours | 1 | adaptive@30 |" in text
     # a second Benign seed (clean 3) and a defended row of seed 1 only: that row is compared with the
     # weights it wraps (Benign seed 1), not with the mean over Benign's seeds
     for row, error in (("benign", 3.0), ("benign+trajectory_smoothing", 3.3)):
