@@ -1,6 +1,6 @@
 task_name: eval
 seed: 0
-ckpt_path: /work/main/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/weights.ckpt
+ckpt_path: /work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/weights.ckpt
 device: cpu
 attacks:
 - none

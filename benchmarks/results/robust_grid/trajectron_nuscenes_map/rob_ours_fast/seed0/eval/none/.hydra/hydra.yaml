@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: /work/main/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/eval/none
+    dir: /work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/eval/none
   sweep:
     dir: outputs/${task_name}/multiruns/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
@@ -110,10 +110,10 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=/work/main/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/eval/none
+    - hydra.run.dir=/work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/eval/none
     - hydra.mode=RUN
     task:
-    - ckpt_path=/work/main/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/weights.ckpt
+    - ckpt_path=/work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/weights.ckpt
     - data=nuscenes
     - data.test_split=val
     - data.test_stride=4
@@ -125,7 +125,7 @@ hydra:
   job:
     name: eval
     chdir: false
-    override_dirname: attacks=[none],ckpt_path=/work/main/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/weights.ckpt,data.test_split=val,data.test_stride=4,data=nuscenes,eval.figures=0,eval.progress=false,eval.records=true,logger=none
+    override_dirname: attacks=[none],ckpt_path=/work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/weights.ckpt,data.test_split=val,data.test_stride=4,data=nuscenes,eval.figures=0,eval.progress=false,eval.records=true,logger=none
     id: ???
     num: ???
     config_name: eval
@@ -139,21 +139,22 @@ hydra:
   runtime:
     version: 1.3.8
     version_base: '1.3'
-    cwd: /work/main
+    cwd: /work/run
     config_sources:
     - path: hydra.conf
       schema: pkg
       provider: hydra
-    - path: /work/main/conf
+    - path: /work/run/conf
       schema: file
       provider: main
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/eval/none
+    output_dir: /work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/eval/none
     choices:
       paths: default
       logger: none
+      defence: null
       attack: null
       model: constant_velocity
       data: nuscenes

@@ -1,4 +1,4 @@
-- ckpt_path=/work/main/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/weights.ckpt
+- ckpt_path=/work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_fast/seed0/weights.ckpt
 - data=nuscenes
 - data.test_split=val
 - data.test_stride=4
