@@ -87,6 +87,15 @@ DEFENCE_PARAMETER = {"randomized_smoothing": "sigma", "trajectory_smoothing": "d
 ATTACK_STRIDE = {"adaptive": 8}
 
 
+def split_row(row: str) -> tuple[str, str | None, str | None]:
+    """`<row>[+<defence>[@<value>]]` -> (trained row, defence or None, value or None)."""
+    trained, plus, defence = row.partition("+")
+    if not plus:
+        return trained, None, None
+    name, at, value = defence.partition("@")
+    return trained, name, value if at else None
+
+
 @dataclass(frozen=True)
 class Job:
     victim: str
@@ -104,16 +113,18 @@ class Job:
     def trained(self) -> Job:
         """The job whose weights this one evaluates: itself, or for a defended row the undefended one
         (a test-time defence trains nothing)."""
-        return Job(self.victim, self.row.partition("+")[0], self.seed)
+        return Job(self.victim, split_row(self.row)[0], self.seed)
 
     @property
     def defence_overrides(self) -> list[str]:
         """eval.py overrides of the row's test-time defence (none for a plain row)."""
-        _, plus, defence = self.row.partition("+")
-        if not plus:
+        _, name, value = split_row(self.row)
+        if name is None:
             return []
-        name, at, value = defence.partition("@")
-        return [f"defence={name}", *([f"defence.{DEFENCE_PARAMETER[name]}={value}"] if at else [])]
+        return [
+            f"defence={name}",
+            *([f"defence.{DEFENCE_PARAMETER[name]}={value}"] if value is not None else []),
+        ]
 
 
 def parse_jobs(victim: str, specs: Sequence[str]) -> list[Job]:
@@ -124,18 +135,17 @@ def parse_jobs(victim: str, specs: Sequence[str]) -> list[Job]:
     jobs = []
     for spec in specs:
         row, sep, seeds = spec.partition(":")
-        trained, plus, defence = row.partition("+")
+        trained, name, value = split_row(row)
         if not (ROOT / "conf" / "experiment" / f"{trained}.yaml").is_file():
             raise SystemExit(f"--jobs {spec!r}: no conf/experiment/{trained}.yaml")
-        if plus:
-            name, at, value = defence.partition("@")
+        if name is not None:
             if not (ROOT / "conf" / "defence" / f"{name}.yaml").is_file():
                 options = sorted(q.stem for q in (ROOT / "conf" / "defence").glob("*.yaml"))
                 raise SystemExit(f"--jobs {spec!r}: no conf/defence/{name}.yaml; options: {options}")
-            if at and name not in DEFENCE_PARAMETER:
+            if value is not None and name not in DEFENCE_PARAMETER:
                 raise SystemExit(f"--jobs {spec!r}: defence {name!r} takes no @<value>")
             try:
-                float(value) if at else None
+                float(value) if value is not None else None
             except ValueError:
                 raise SystemExit(f"--jobs {spec!r}: @{value} must be a number") from None
         try:
@@ -349,10 +359,9 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
                 base = benign_of(rows, row)
                 if base and row != "benign" and all(attack in j["records"] for j in base):
                     brecs = [j["records"][attack] for j in base]
-                    n = len(recs)
                     diff = bootstrap.bootstrap(
                         [*recs, *brecs],
-                        lambda *m, n=n: np.mean(m[:n], 0) - np.mean(m[n:], 0),
+                        bootstrap.over_groups(np.subtract, len(recs), len(brecs)),
                         metric,
                         replicates=replicates,
                     )
@@ -378,17 +387,6 @@ def benign_of(rows: dict[str, list[dict]], row: str) -> list[dict]:
     return same if len(same) == len(seeds) else []
 
 
-def _share_removed(m: int, n: int):
-    """Bootstrap statistic over m Benign attacked, n row attacked and m Benign clean record sets (seeds
-    averaged): (A_benign - A_row) / (A_benign - C_benign)."""
-
-    def statistic(*means: np.ndarray) -> np.ndarray:
-        ab, ar, cb = np.mean(means[:m], 0), np.mean(means[m : m + n], 0), np.mean(means[m + n :], 0)
-        return (ab - ar) / np.where(np.abs(ab - cb) > 1e-12, ab - cb, np.nan)
-
-    return statistic
-
-
 def goal(rows: dict[str, list[dict]], replicates: int, metric: str = "minADE_5") -> dict:
     """Per robust row, against Benign (means over each row's seeds, paired over the same scenes, scene
     bootstrap): the clean cost (C_row - C_benign) / C_benign under `none`, and for each attack the share
@@ -401,11 +399,10 @@ def goal(rows: dict[str, list[dict]], replicates: int, metric: str = "minADE_5")
         if row == "benign" or not base:
             continue
         cell: dict[str, dict] = {}
-        n = len(jobs)
         if all("none" in j["records"] for j in jobs + base):
             cell["clean_cost"] = bootstrap.bootstrap(
                 [*(j["records"]["none"] for j in jobs), *(j["records"]["none"] for j in base)],
-                lambda *x, n=n: np.mean(x[:n], 0) / np.mean(x[n:], 0) - 1,
+                bootstrap.over_groups(bootstrap.relative_change, len(jobs), len(base)),
                 metric,
                 replicates=replicates,
             )
@@ -418,7 +415,7 @@ def goal(rows: dict[str, list[dict]], replicates: int, metric: str = "minADE_5")
                 continue
             cell[f"gain_removed/{attack}"] = bootstrap.bootstrap(
                 [*benign_attacked, *attacked, *(bootstrap.benign_view(r, metric) for r in benign_attacked)],
-                _share_removed(len(base), len(jobs)),
+                bootstrap.over_groups(bootstrap.share_of_gain, len(base), len(jobs), len(base)),
                 metric,
                 replicates=replicates,
             )
@@ -484,14 +481,13 @@ def compare(
             continue
         a = [j["records"][attack] for j in jobs[row]]
         b = [j["records"][attack] for j in jobs[reference]]
-        n = len(a)
         cells = []
         for metric in TABLE_METRICS:
             if metric not in a[0]:
                 cells.append("-")
                 continue
             d = bootstrap.bootstrap(
-                [*a, *b], lambda *m, n=n: np.mean(m[:n], 0) - np.mean(m[n:], 0), metric, replicates=replicates
+                [*a, *b], bootstrap.over_groups(np.subtract, len(a), len(b)), metric, replicates=replicates
             )
             cells.append(f"{_fmt(metric, d['value'])} [{_fmt(metric, d['lo'])}, {_fmt(metric, d['hi'])}]")
         lines.append(f"| {attack} | " + " | ".join(cells) + " |")

@@ -92,17 +92,39 @@ def mean_ci(records: Records, metric: str, **kwargs) -> dict[str, float]:
 
 def paired_difference(a: Records, b: Records, metric: str, **kwargs) -> dict[str, float]:
     """mean(a) - mean(b) on the same scenes, CI from the same scene replicates for both."""
-    return bootstrap([a, b], lambda x, y: x - y, metric, **kwargs)
+    return bootstrap([a, b], np.subtract, metric, **kwargs)
+
+
+def share_of_gain(
+    benign_attacked: np.ndarray, robust_attacked: np.ndarray, benign_clean: np.ndarray
+) -> np.ndarray:
+    """(A_benign - A_robust) / (A_benign - C_benign): the share of the Benign model's attack gain that a
+    robust model removes (1: attacked as good as Benign's clean error); NaN where the attack gained
+    nothing."""
+    gain = benign_attacked - benign_clean
+    return (benign_attacked - robust_attacked) / np.where(np.abs(gain) > 1e-12, gain, np.nan)
+
+
+def relative_change(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a / b - 1, e.g. a robust row's clean cost against Benign."""
+    return a / b - 1
+
+
+def over_groups(statistic: Callable[..., np.ndarray], *sizes: int) -> Callable[..., np.ndarray]:
+    """A bootstrap statistic over consecutive groups of record sets (e.g. the seeds of a row, then the
+    seeds of Benign): each group's means are averaged over its sets, then `statistic(*group_means)`."""
+    bounds = np.cumsum([0, *sizes])
+
+    def grouped(*means: np.ndarray) -> np.ndarray:
+        if len(means) != bounds[-1]:
+            raise ValueError(f"expected {bounds[-1]} record sets (groups of {sizes}), got {len(means)}")
+        return statistic(*(np.mean(means[a:b], 0) for a, b in zip(bounds[:-1], bounds[1:], strict=True)))
+
+    return grouped
 
 
 def gain_removed(
     benign_attacked: Records, robust_attacked: Records, benign_clean: Records, metric: str, **kwargs
 ) -> dict[str, float]:
-    """(A_benign - A_robust) / (A_benign - C_benign): the share of the Benign model's attack gain that
-    the robust model removes (1: attacked as good as Benign's clean error), CI by paired bootstrap."""
-    return bootstrap(
-        [benign_attacked, robust_attacked, benign_clean],
-        lambda ab, ar, cb: (ab - ar) / np.where(np.abs(ab - cb) > 1e-12, ab - cb, np.nan),
-        metric,
-        **kwargs,
-    )
+    """`share_of_gain` of one Benign and one robust model, CI by paired scene bootstrap."""
+    return bootstrap([benign_attacked, robust_attacked, benign_clean], share_of_gain, metric, **kwargs)
