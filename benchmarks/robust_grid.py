@@ -85,6 +85,10 @@ DEFENCE_PARAMETER = {"randomized_smoothing": "sigma", "trajectory_smoothing": "d
 # evaluated on every K-th record of each scene instead of --stride (the adaptive evaluation costs about
 # 40 paper-setting attacks: every 8th record, still all 185 val scenes)
 ATTACK_STRIDE = {"adaptive": 8}
+# The augmentation table: each row trained with AdvDO augmentation, and the row it adds augmentation to
+AUGMENTED = {"aug_advdo": "benign", "rob_ours_aug": "rob_ours_tuned"}
+# The paper's augmentation table (AgentFormer, clean minADE_5 / minFDE_5): Benign -> + AdvDO augmentation
+PAPER_AUGMENTATION = {"agentformer": ((1.83, 3.81), (1.69, 3.57))}
 
 
 def split_row(row: str) -> tuple[str, str | None, str | None]:
@@ -368,7 +372,12 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
                     est["diff_vs_benign"] = {k: diff[k] for k in ("value", "lo", "hi")}
                 cell[metric] = est
             cells[row][attack] = cell
-    out = {"victim": victim, "rows": cells, "goal": goal(rows, replicates)}
+    out = {
+        "victim": victim,
+        "rows": cells,
+        "goal": goal(rows, replicates),
+        "augmentation": augmentation(rows, replicates),
+    }
     (root / victim / "table.json").write_text(json.dumps(out, indent=2))
     (root / victim / "table.md").write_text(markdown(out))
     tradeoff_plot(out, root / victim / "tradeoff.png")
@@ -420,6 +429,32 @@ def goal(rows: dict[str, list[dict]], replicates: int, metric: str = "minADE_5")
                 replicates=replicates,
             )
         out[row] = cell
+    return out
+
+
+def augmentation(
+    rows: dict[str, list[dict]], replicates: int, metrics: Sequence[str] = ("minADE_5", "minFDE_5")
+) -> dict:
+    """Per AUGMENTED pair present (e.g. aug_advdo over benign): the relative change of each metric,
+    augmented / base - 1 (means over each row's seeds, paired over the same scenes, scene bootstrap),
+    clean and under every attack both rows were evaluated with."""
+    out: dict[str, dict] = {}
+    for row, base_row in AUGMENTED.items():
+        jobs, base = rows.get(row, []), rows.get(base_row, [])
+        if not jobs or not base:
+            continue
+        cell: dict[str, dict] = {}
+        for attack in in_table_order(set.intersection(*(set(j["records"]) for j in jobs + base))):
+            a, b = [j["records"][attack] for j in jobs], [j["records"][attack] for j in base]
+            for metric in metrics:
+                if metric in a[0] and metric in b[0]:
+                    cell[f"{attack}/{metric}"] = bootstrap.bootstrap(
+                        [*a, *b],
+                        bootstrap.over_groups(bootstrap.relative_change, len(a), len(b)),
+                        metric,
+                        replicates=replicates,
+                    )
+        out[row] = {"base": base_row, "seeds": [len(jobs), len(base)], "change": cell}
     return out
 
 
@@ -558,6 +593,8 @@ def markdown(out: dict) -> str:
                 for e in [cell.get("clean_cost"), *(cell.get(f"gain_removed/{a}") for a in attacks)]
             ]
             lines.append(f"| {row} | " + " | ".join(parts) + " |")
+    if out.get("augmentation"):
+        lines += augmentation_markdown(out)
     lines += [
         "",
         "Training cost (wall seconds of the fine-tuning, mean over seeds; same optimizer steps):",
@@ -567,9 +604,44 @@ def markdown(out: dict) -> str:
     ]
     benign = out["rows"].get("benign", {}).get("train_seconds")
     for row, cell in out["rows"].items():
+        if split_row(row)[1] is not None:
+            lines.append(f"| {row} | - | - (test-time defence on {split_row(row)[0]}'s weights) | - |")
+            continue
         ratio = f"{cell['train_seconds'] / benign:.2f}" if benign else "-"
         lines.append(f"| {row} | {cell['optimizer_steps']} | {cell['train_seconds']:.0f} | {ratio} |")
     return "\n".join(lines) + "\n"
+
+
+def augmentation_markdown(out: dict) -> list[str]:
+    """The augmentation table: relative change of each augmented row against the row it augments."""
+    pairs = out["augmentation"]
+    columns = in_table_order({k.split("/")[0] for p in pairs.values() for k in p["change"]})
+    lines = [
+        "",
+        "Augmentation: change of minADE_5 (minFDE_5) from adding AdvDO augmentation, augmented / base - 1, "
+        "paired over the same scenes, 95 % scene-bootstrap CI (negative: augmentation lowers the error).",
+        "",
+        "| row | over | seeds | " + " | ".join(columns) + " |",
+        "|---|---|---|" + "---:|" * len(columns),
+    ]
+    for row, pair in pairs.items():
+        parts = []
+        for attack in columns:
+            texts = [
+                f"{100 * e['value']:+.1f} % [{100 * e['lo']:+.1f}, {100 * e['hi']:+.1f}]"
+                for e in (pair["change"].get(f"{attack}/{m}") for m in ("minADE_5", "minFDE_5"))
+                if e
+            ]
+            parts.append(" (".join(texts) + (")" if len(texts) > 1 else "") if texts else "-")
+        seeds = f"{pair['seeds'][0]} vs {pair['seeds'][1]}"
+        lines.append(f"| {row} | {pair['base']} | {seeds} | " + " | ".join(parts) + " |")
+    paper = PAPER_AUGMENTATION.get(out["victim"].split("_")[0])
+    if paper:
+        (a0, f0), (a1, f1) = paper
+        clean = f"{100 * (a1 / a0 - 1):+.1f} % ({100 * (f1 / f0 - 1):+.1f} %)"
+        parts = [clean if attack == "none" else "-" for attack in columns]
+        lines.append("| paper (AgentFormer, full size, clean) | benign | - | " + " | ".join(parts) + " |")
+    return lines
 
 
 def main(argv: Sequence[str] | None = None) -> None:

@@ -481,3 +481,26 @@ def test_sweep_plot_reads_every_finished_trial_and_finds_the_best(tmp_path):
     assert rows[0]["worst_attacked_minADE_5"] == pytest.approx(3.8)
     out = sweep_plot.plot(rows, "regime.clean_weight", "val/selection_minADE_5", tmp_path / "s.png", "t")
     assert out.stat().st_size > 1000
+
+
+def test_grid_augmentation_table_compares_each_augmented_row_with_the_row_it_augments(tmp_path):
+    victim, scenes = "agentformer_v", ["a", "a", "b", "c"]
+    # aug_advdo augments benign (2.0 -> 1.8: -10 %); rob_ours_aug augments rob_ours_tuned (2.5 -> 2.0: -20 %),
+    # not benign (which would read 0 %)
+    clean = {"benign": 2.0, "aug_advdo": 1.8, "rob_ours_tuned": 2.5, "rob_ours_aug": 2.0}
+    for row, error in clean.items():
+        d = tmp_path / victim / row / "seed0"
+        (d / "eval" / "none").mkdir(parents=True)
+        recs = {"scene": scenes, "agents": [1.0] * 4, "minADE_5": [error] * 4, "minFDE_5": [2 * error] * 4}
+        (d / "eval" / "none" / "records.json").write_text(json.dumps({"none": recs}))
+        train = {"seconds": 1.0, "optimizer_steps": 5}
+        (d / "result.json").write_text(
+            json.dumps({"row": row, "seed": 0, "attacks": {"none": {}}, "train": train})
+        )
+    out = robust_grid.table(tmp_path, victim, replicates=200)["augmentation"]
+    assert out["aug_advdo"]["base"] == "benign"
+    assert out["aug_advdo"]["change"]["none/minADE_5"]["value"] == pytest.approx(-0.1)
+    assert out["rob_ours_aug"]["change"]["none/minFDE_5"]["value"] == pytest.approx(-0.2)
+    text = (tmp_path / victim / "table.md").read_text()
+    assert "| rob_ours_aug | rob_ours_tuned | 1 vs 1 | -20.0 % [-20.0, -20.0] (-20.0 % [" in text
+    assert "| paper (AgentFormer, full size, clean) | benign | - | -7.7 % (-6.3 %) |" in text
