@@ -185,6 +185,7 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
             bounds=PhysicalBounds(**cfg.eval.bounds),
             realism=cfg.eval.realism,
             records=records,
+            score_draws=cfg.eval.score_draws,
         )
     results = {name: results[name] for name in attacks}
     (output_dir / "robustness.json").write_text(json.dumps(results, indent=2))
@@ -197,7 +198,13 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
         f"data: {cfg.data.name}, split {cfg.eval.split}"
         + (f", first {cfg.eval.max_batches} batches" if cfg.eval.max_batches else ", all batches"),
         *([f"defence: {defence}"] if defence else []),
-        f"K = {cfg.data.num_samples}; rates (MR, ORR, VR, changes) in percent, distances in metres",
+        f"K = {cfg.data.num_samples}"
+        + (
+            f", prediction metrics averaged over {cfg.eval.score_draws} latent draws"
+            if cfg.eval.score_draws > 1
+            else ""
+        )
+        + "; rates (MR, ORR, VR, changes) in percent, distances in metres",
         "metrics over the scored agents of the attacked scenes unless the table says otherwise",
     ]
     if len(groups) > 1:

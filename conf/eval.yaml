@@ -35,6 +35,9 @@ eval:
   # records.json: one row per attacked scene (scene, frame, agents, metric sums) for intervals by a
   # bootstrap over scenes (trainers.bootstrap; benchmarks.robust_grid)
   records: false
+  # latent draws per scored prediction (D forwards of K samples), every prediction metric averaged over
+  # them: less sampling noise in minADE_K & co. at D x the scoring forwards (the attacks are unchanged)
+  score_draws: 1
   # violation rate: bounded dense fit (advdo.realism.violation_rate) under the hard bounds
   realism:
     tol: 0.1

@@ -16,7 +16,7 @@ from models.constant_velocity import ConstantVelocity
 from tests.factories import make_batch
 from tests.helpers import compose_config
 from train import train
-from trainers.metrics import TrajectoryMetrics
+from trainers.metrics import TrajectoryMetrics, per_agent_errors
 from trainers.module import load_predictor
 from trainers.robustness import evaluate_attacks, format_table, format_value, prediction_seed
 
@@ -73,6 +73,41 @@ def clean_metrics(predictor, cfg, max_batches, attacked_only, seed=0):
             mask = NoAttack()(predictor, batch).attacked[:, None].expand(-1, batch.num_agents)
         metrics.update(samples, batch, mask)
     return {k: float(v) for k, v in metrics.compute().items()}
+
+
+def test_score_draws_average_the_metrics_over_independent_latent_draws(tmp_path):
+    cfg = compose_config(
+        "eval", [*TINY, "model=lstm", "model.hidden=16", "attacks=[none]"], output_dir=tmp_path
+    )
+    torch.manual_seed(0)
+    predictor = instantiate(cfg.model)  # untrained LSTM CVAE: its samples depend on the latent draw
+    loader = scored_loader(cfg)
+    single, drawn = ({"none": NoAttack()}, {})
+    one = evaluate_attacks(predictor, loader, single, 5, max_batches=2, progress=False)["none"]
+    two = evaluate_attacks(
+        predictor, loader, single, 5, max_batches=2, progress=False, records=drawn, score_draws=2
+    )["none"]
+    # by hand: each agent's best-of-5 error under draw 0 (the single-draw seed) and under draw 1, averaged
+    errors, misses, agents = 0.0, 0.0, 0.0
+    for i, batch in enumerate(loader):
+        if i >= 2:
+            break
+        mask = batch.pred_mask & NoAttack()(predictor, batch).attacked[:, None]
+        for draw in (0, 1):
+            torch.manual_seed(prediction_seed(0, i, draw))
+            with torch.no_grad():
+                samples = predictor.eval()(batch, num_samples=5).samples
+            per_agent = per_agent_errors(samples, batch)
+            errors += 0.5 * float((per_agent["minADE"] * mask).sum())
+            misses += 0.5 * float((per_agent["MR"] * mask).sum())
+        agents += float(mask.sum())
+    assert two["minADE_5"] == pytest.approx(errors / agents, rel=1e-6)
+    assert two["MR_5"] == pytest.approx(misses / agents, rel=1e-6)
+    assert abs(two["MR_5"] - one["MR_5"]) > 0.005  # the second draw counts (misses flip between draws)
+    assert two["agents"] == one["agents"] == agents  # agents are counted once, not once per draw
+    assert sum(drawn["none"]["minADE_5"]) / sum(drawn["none"]["agents"]) == pytest.approx(two["minADE_5"])
+    with pytest.raises(ValueError, match="eval.score_draws"):
+        evaluate_attacks(predictor, loader, single, 5, max_batches=1, progress=False, score_draws=0)
 
 
 def markdown_tables(text):

@@ -115,7 +115,7 @@ def independent_increase(cfg, source_ckpt: str, target_ckpt: str) -> float:
     from eval import attack_configs, scored_loader
     from trainers.metrics import per_agent_errors
     from trainers.module import load_predictor
-    from trainers.robustness import _predict, prediction_seed
+    from trainers.robustness import _predict
 
     with open_dict(cfg):
         cfg.attacks = ["opt_init"]
@@ -132,7 +132,7 @@ def independent_increase(cfg, source_ckpt: str, target_ckpt: str) -> float:
         result = attack(source, batch)
         scored = (batch.pred_mask & result.attacked[:, None]).to(torch.float64)
         for j, inputs in enumerate((result.batch, batch)):
-            errors = per_agent_errors(_predict(target, inputs, 5, prediction_seed(seed, i)), batch)["minADE"]
+            errors = per_agent_errors(_predict(target, inputs, 5, seed, i, 1), batch)["minADE"]
             sums[j] += (errors.to(torch.float64) * scored).sum()
     return float(sums[0] / sums[1] - 1)
 

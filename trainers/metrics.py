@@ -23,8 +23,18 @@ from data.batch import SceneBatch
 MISS_THRESHOLD_M = 2.0
 
 
+def _over_draws(fn, samples: Tensor, batch: SceneBatch) -> dict[str, Tensor]:
+    """fn's per-agent values averaged over the draws of samples [B, N, D, K, T, 2]."""
+    draws = [fn(samples[:, :, d], batch) for d in range(samples.shape[2])]
+    return {key: torch.stack([v[key] for v in draws]).mean(0) for key in draws[0]}
+
+
 def per_agent_errors(samples: Tensor, batch: SceneBatch) -> dict[str, Tensor]:
-    """Per-agent [B, N] best-of-K errors from samples [B, N, K, T, 2] (masked future steps ignored)."""
+    """Per-agent [B, N] best-of-K errors from samples [B, N, K, T, 2] (masked future steps ignored), or
+    from D independent draws of K samples [B, N, D, K, T, 2]: the best-of-K errors averaged over the
+    draws (a lower-variance estimate of the same expected metric, `eval.score_draws`)."""
+    if samples.dim() == 6:
+        return _over_draws(per_agent_errors, samples, batch)
     err = torch.linalg.vector_norm(samples - batch.fut[:, :, None], dim=-1)  # [B, N, K, T]
     step = batch.fut_mask[:, :, None].to(err.dtype)  # [B, N, 1, T]
     steps = step.sum(-1).clamp(min=1)
@@ -42,7 +52,10 @@ def per_agent_errors(samples: Tensor, batch: SceneBatch) -> dict[str, Tensor]:
 
 
 def per_agent_offroad(samples: Tensor, batch: SceneBatch) -> dict[str, Tensor]:
-    """Per-agent [B, N] off-road rates of samples [B, N, K, T, 2]; needs batch.maps."""
+    """Per-agent [B, N] off-road rates of samples [B, N, K, T, 2] (or [B, N, D, K, T, 2]: averaged over
+    the D draws); needs batch.maps."""
+    if samples.dim() == 6:
+        return _over_draws(per_agent_offroad, samples, batch)
     off = ~batch.maps.is_drivable(samples)  # [B, N, K, T]
     return {"ORR": off.any(-1).float().mean(-1), "ORR_steps": off.float().mean((-1, -2))}
 
@@ -62,9 +75,10 @@ class TrajectoryMetrics(Metric):
         self.add_state("map_agents", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, samples: Tensor, batch: SceneBatch, mask: Tensor | None = None) -> None:
-        """samples [B, N, K, T, 2]; `mask` [B, N] restricts the scored agents further (e.g. Motion only)."""
-        if samples.shape[2] != self.num_samples:
-            raise ValueError(f"metrics expect K={self.num_samples} samples, got {samples.shape[2]}")
+        """samples [B, N, K, T, 2] (or D draws, [B, N, D, K, T, 2]); `mask` [B, N] restricts the scored
+        agents further (e.g. Motion only)."""
+        if samples.shape[-3] != self.num_samples:
+            raise ValueError(f"metrics expect K={self.num_samples} samples, got {samples.shape[-3]}")
         scored = batch.pred_mask if mask is None else batch.pred_mask & mask
         weight = scored.to(torch.float64)
         samples = samples.detach()
@@ -112,8 +126,8 @@ class PlanningAwareMetrics(Metric):
             self.add_state(name, default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, samples: Tensor, batch: SceneBatch, weight: Tensor, agents: Tensor) -> None:
-        """samples [B, N, K, T, 2]; weight [B, N] sensitivities (>= 0); agents [B, N] bool, the agents
-        that enter (their weight may be 0)."""
+        """samples [B, N, K, T, 2] (or D draws, [B, N, D, K, T, 2]); weight [B, N] sensitivities (>= 0);
+        agents [B, N] bool, the agents that enter (their weight may be 0)."""
         w = torch.where(agents, weight, torch.zeros_like(weight)).detach().to(torch.float64)
         errors = per_agent_errors(samples.detach(), batch)
         for name, key in (("ADE", "minADE"), ("FDE", "minFDE"), ("MR", "MR")):

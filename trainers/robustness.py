@@ -159,8 +159,14 @@ def evaluate_attacks(
     realism: Mapping | None = None,
     records: dict[str, dict[str, list]] | None = None,
     pi_offset: float | None = None,
+    score_draws: int = 1,
 ) -> dict[str, dict[str, float]]:
     """Per attack name, the flat metrics of the module docstring, over the first `max_batches` batches.
+
+    `score_draws` = D > 1 scores each prediction under D independent latent draws (D forwards of K
+    samples each, seeds `prediction_seed(seed, i, d)`; draw 0 is the single-draw seed) and averages every
+    prediction metric over them: the expected best-of-K error, with less sampling noise than one draw.
+    The attacks are unchanged, and the realism metrics do not depend on the draws.
 
     `records` (a dict, filled per attack name; single-frame attacks): one row per attacked scene with its
     scene name, frame, scored-agent count `agents` and the sums of the per-agent metrics over those
@@ -174,6 +180,8 @@ def evaluate_attacks(
     """
     if figures and figure_dir is None and tb_logger is None:
         raise ValueError("figures > 0 needs a figure_dir or a tb_logger")
+    if score_draws < 1:
+        raise ValueError(f"score_draws (eval.score_draws) must be >= 1, got {score_draws}")
     writer = getattr(tb_logger, "experiment", tb_logger)
     bounds = bounds or PhysicalBounds()
     device = _device(predictor)
@@ -216,10 +224,10 @@ def evaluate_attacks(
                 if same_rows and frames in benign_cache:
                     benign = benign_cache[frames]
                 else:
-                    benign = _predict(predictor, clean_in, num_samples, prediction_seed(seed, i))
+                    benign = _predict(predictor, clean_in, num_samples, seed, i, score_draws)
                     if same_rows:
                         benign_cache[frames] = benign
-                adv = _predict(predictor, adv_in, num_samples, prediction_seed(seed, i))
+                adv = _predict(predictor, adv_in, num_samples, seed, i, score_draws)
                 tallies[name].update(clean, result, benign, adv, frames, batch.batch_size, i)
                 if records is not None and frames == 1:
                     scene_records(records.setdefault(name, {}), clean, result, benign, adv, num_samples)
@@ -298,16 +306,24 @@ def _bar(enabled: bool, description: str, total: int | None) -> Iterator[Callabl
         yield lambda: bar.advance(task)
 
 
-def prediction_seed(seed: int, batch_index: int) -> int:
-    """The seed of batch `batch_index`'s scored predictions: a derived 63-bit seed, so that no attack's
-    own small integer seed (`attack_mode(predictor, seed)`) ever equals it."""
-    return derive_seed(seed, PREDICTIONS, batch_index)
+def prediction_seed(seed: int, batch_index: int, draw: int = 0) -> int:
+    """The seed of batch `batch_index`'s scored predictions (latent draw `draw`): a derived 63-bit seed,
+    so that no attack's own small integer seed (`attack_mode(predictor, seed)`) ever equals it."""
+    if draw == 0:
+        return derive_seed(seed, PREDICTIONS, batch_index)
+    return derive_seed(seed, PREDICTIONS, batch_index, draw)
 
 
-def _predict(predictor: nn.Module, batch: SceneBatch, k: int, seed: int) -> Tensor:
+def _predict(
+    predictor: nn.Module, batch: SceneBatch, k: int, seed: int, batch_index: int, draws: int
+) -> Tensor:
+    """Samples [B, N, K, T, 2] of one latent draw, or [B, N, D, K, T, 2] of D draws."""
+    out = []
     with isolate_rng(), torch.no_grad():
-        torch.manual_seed(seed)
-        return predictor(batch, num_samples=k).samples
+        for draw in range(draws):
+            torch.manual_seed(prediction_seed(seed, batch_index, draw))
+            out.append(predictor(batch, num_samples=k).samples)
+    return out[0] if draws == 1 else torch.stack(out, dim=2)
 
 
 def _device(predictor: nn.Module) -> torch.device:
@@ -510,6 +526,8 @@ def _figure(
     (red) and adversarial (orange) predictions; for L_p > 1 the last window's predictions."""
     rows = result.attacked.nonzero().flatten()[:scenes]
     last = slice((frames - 1) * clean.batch_size, frames * clean.batch_size)
+    if benign.dim() == 6:  # several latent draws: plot the first
+        benign, adv = benign[:, :, 0], adv[:, :, 0]
     fig = plot_scenes(
         clean.index(rows),
         benign[last][rows],
