@@ -349,10 +349,10 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
             "train_seconds": float(np.mean([j["train"]["seconds"] for j in jobs])),
             "optimizer_steps": jobs[0]["train"]["optimizer_steps"],
         }
-        attacks = sorted(set.intersection(*(set(j["records"]) for j in jobs)))
-        for attack in attacks:
-            recs = [j["records"][attack] for j in jobs]
-            cell = {}
+        for attack in sorted({a for j in jobs for a in j["records"]}):
+            evaluated, base = paired_sets(rows, row, attack)
+            recs = [j["records"][attack] for j in evaluated]
+            cell: dict = {"seeds": sorted(j["seed"] for j in evaluated)}
             for metric in TABLE_METRICS:
                 if metric not in recs[0]:
                     continue
@@ -360,8 +360,7 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
                 per_seed = [float(np.sum(r[metric]) / max(np.sum(r["agents"]), 1)) for r in recs]
                 est["seed_sd"] = float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else None
                 est["per_seed"] = per_seed
-                base = benign_of(rows, row)
-                if base and row != "benign" and all(attack in j["records"] for j in base):
+                if base and row != "benign":
                     brecs = [j["records"][attack] for j in base]
                     diff = bootstrap.bootstrap(
                         [*recs, *brecs],
@@ -384,16 +383,27 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
     return out
 
 
-def benign_of(rows: dict[str, list[dict]], row: str) -> list[dict]:
-    """The Benign jobs `row` is compared with: every Benign seed (training seeds are independent draws),
-    except for a defended Benign, `benign+<defence>`, which is compared with exactly the weights it wraps
-    (Benign's jobs of its seeds)."""
+def benign_of(rows: dict[str, list[dict]], row: str, jobs: list[dict] | None = None) -> list[dict]:
+    """The Benign jobs `row` (or its `jobs`) is compared with: every Benign seed (training seeds are
+    independent draws), except for a defended Benign, `benign+<defence>`, which is compared with exactly
+    the weights it wraps (Benign's jobs of its seeds)."""
     base = rows.get("benign", [])
     if not row.startswith("benign+"):
         return base
-    seeds = {j["seed"] for j in rows[row]}
+    seeds = {j["seed"] for j in (rows[row] if jobs is None else jobs)}
     same = [j for j in base if j["seed"] in seeds]
     return same if len(same) == len(seeds) else []
+
+
+def paired_sets(rows: dict[str, list[dict]], row: str, attack: str) -> tuple[list[dict], list[dict]]:
+    """The row's jobs evaluated under `attack`, and the Benign jobs evaluated under it that they are
+    compared with (empty if none). An attack may have run on some seeds only (e.g. the costly adaptive
+    evaluation); each cell then rests on those, and says how many."""
+    evaluated = [j for j in rows[row] if attack in j["records"]]
+    base = [j for j in benign_of(rows, row, evaluated) if attack in j["records"]]
+    if row.startswith("benign+") and len(base) != len(evaluated):
+        base = []  # a defended Benign is compared with the weights it wraps only
+    return evaluated, base
 
 
 def goal(rows: dict[str, list[dict]], replicates: int, metric: str = "minADE_5") -> dict:
@@ -404,27 +414,28 @@ def goal(rows: dict[str, list[dict]], replicates: int, metric: str = "minADE_5")
     attack's gain at <= 3 % clean cost)."""
     out: dict[str, dict] = {}
     for row, jobs in rows.items():
-        base = benign_of(rows, row)
-        if row == "benign" or not base:
+        if row == "benign" or not benign_of(rows, row):
             continue
         cell: dict[str, dict] = {}
-        if all("none" in j["records"] for j in jobs + base):
+        evaluated, base = paired_sets(rows, row, "none")
+        if evaluated and base:
             cell["clean_cost"] = bootstrap.bootstrap(
-                [*(j["records"]["none"] for j in jobs), *(j["records"]["none"] for j in base)],
-                bootstrap.over_groups(bootstrap.relative_change, len(jobs), len(base)),
+                [*(j["records"]["none"] for j in evaluated), *(j["records"]["none"] for j in base)],
+                bootstrap.over_groups(bootstrap.relative_change, len(evaluated), len(base)),
                 metric,
                 replicates=replicates,
             )
         for attack in in_table_order({a for j in jobs for a in j["records"]}):
-            if attack == "none" or not all(attack in j["records"] for j in jobs + base):
+            evaluated, base = paired_sets(rows, row, attack)
+            if attack == "none" or not evaluated or not base:
                 continue
-            attacked = [j["records"][attack] for j in jobs]
+            attacked = [j["records"][attack] for j in evaluated]
             benign_attacked = [j["records"][attack] for j in base]
             if f"benign/{metric}" not in benign_attacked[0]:
                 continue
             cell[f"gain_removed/{attack}"] = bootstrap.bootstrap(
                 [*benign_attacked, *attacked, *(bootstrap.benign_view(r, metric) for r in benign_attacked)],
-                bootstrap.over_groups(bootstrap.share_of_gain, len(base), len(jobs), len(base)),
+                bootstrap.over_groups(bootstrap.share_of_gain, len(base), len(evaluated), len(base)),
                 metric,
                 replicates=replicates,
             )
@@ -444,8 +455,11 @@ def augmentation(
         if not jobs or not base:
             continue
         cell: dict[str, dict] = {}
-        for attack in in_table_order(set.intersection(*(set(j["records"]) for j in jobs + base))):
-            a, b = [j["records"][attack] for j in jobs], [j["records"][attack] for j in base]
+        for attack in in_table_order({a for j in jobs for a in j["records"]}):
+            a = [j["records"][attack] for j in jobs if attack in j["records"]]
+            b = [j["records"][attack] for j in base if attack in j["records"]]
+            if not b:
+                continue
             for metric in metrics:
                 if metric in a[0] and metric in b[0]:
                     cell[f"{attack}/{metric}"] = bootstrap.bootstrap(
@@ -552,6 +566,7 @@ def markdown(out: dict) -> str:
     ]
     for row, cell in out["rows"].items():
         for attack in in_table_order(set(cell) - {"seeds", "train_seconds", "optimizer_steps"}):
+            seeds = len(cell[attack]["seeds"])
             parts = []
             for metric in TABLE_METRICS:
                 if metric not in cell[attack]:
@@ -568,7 +583,7 @@ def markdown(out: dict) -> str:
             sd = cell[attack].get("minADE_5", {}).get("seed_sd")
             paper = paper_numbers(out["victim"]).get((row, attack))
             lines.append(
-                f"| {row} | {len(cell['seeds'])} | {attack} | "
+                f"| {row} | {seeds} | {attack} | "
                 + " | ".join(parts)
                 + f" | {'-' if sd is None else f'{sd:.3f}'} | "
                 + (f"{paper[0]:.2f} / {paper[1]:.2f}" if paper else "-")

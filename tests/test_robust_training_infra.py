@@ -397,6 +397,12 @@ def test_grid_goal_is_the_share_of_benigns_attack_gain_removed_and_the_clean_cos
             json.dumps({"row": row, "seed": 1, "attacks": {"none": {}}, "train": train})
         )
     out = robust_grid.table(tmp_path, victim, replicates=300)
+    # Benign seed 1 has no adaptive evaluation: that column rests on seed 0 alone (and says so), while the
+    # clean cost averages both Benign seeds (clean 2 and 3)
+    assert out["goal"]["rob_ours"]["gain_removed/adaptive@30"]["value"] == pytest.approx(0.4)
+    assert out["goal"]["rob_ours"]["clean_cost"]["value"] == pytest.approx(2.2 / 2.5 - 1)
+    assert out["rows"]["benign"]["adaptive@30"]["seeds"] == [0]
+    assert "| benign | 1 | adaptive@30 |" in (tmp_path / victim / "table.md").read_text()
     assert out["goal"]["benign+trajectory_smoothing"]["clean_cost"]["value"] == pytest.approx(0.1)
     diff = out["rows"]["benign+trajectory_smoothing"]["none"]["minADE_5"]["diff_vs_benign"]["value"]
     assert diff == pytest.approx(0.3)
