@@ -473,7 +473,9 @@ def augmentation(
 
 
 def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str = "minADE_5") -> Path | None:
-    """Clean vs attacked `metric` per row, 95 % scene-bootstrap CI bars (rows with both attacks only)."""
+    """Left: clean vs attacked `metric` per row, 95 % scene-bootstrap CI bars (rows with both attacks).
+    Right: the same rows against Benign, paired: clean cost vs share of Benign's `attacked` gain removed,
+    with the goal region (>= 50 % removed at <= 3 % clean cost) shaded; the paired CIs are the narrow ones."""
     rows = {r: c for r, c in out["rows"].items() if "none" in c and attacked in c and metric in c["none"]}
     if not rows:
         return None
@@ -482,23 +484,58 @@ def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    for row, cell in rows.items():
-        x, y = cell["none"][metric], cell[attacked][metric]
-        ax.errorbar(
-            x["value"],
-            y["value"],
-            xerr=[[x["value"] - x["lo"]], [x["hi"] - x["value"]]],
-            yerr=[[y["value"] - y["lo"]], [y["hi"] - y["value"]]],
+    fig, (ax, paired) = plt.subplots(1, 2, figsize=(12, 4.8))
+    colors = dict(zip(rows, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3, strict=False))
+
+    def bars(axis, row, x, y, scale=1.0, label=None):
+        axis.errorbar(
+            scale * x["value"],
+            scale * y["value"],
+            xerr=[[scale * (x["value"] - x["lo"])], [scale * (x["hi"] - x["value"])]],
+            yerr=[[scale * (y["value"] - y["lo"])], [scale * (y["hi"] - y["value"])]],
             fmt="o",
             capsize=3,
-            label=f"{row} ({len(cell['seeds'])} seed{'s' if len(cell['seeds']) > 1 else ''})",
+            color=colors[row],
+            label=label,
         )
+
+    for row, cell in rows.items():
+        seeds = len(cell["none"]["seeds"]) if "seeds" in cell["none"] else len(cell["seeds"])
+        bars(
+            ax,
+            row,
+            cell["none"][metric],
+            cell[attacked][metric],
+            label=f"{row} ({seeds} seed{'s' * (seeds > 1)})",
+        )
+        goal_cell = out.get("goal", {}).get(row, {})
+        if "clean_cost" in goal_cell and f"gain_removed/{attacked}" in goal_cell:
+            bars(paired, row, goal_cell["clean_cost"], goal_cell[f"gain_removed/{attacked}"], scale=100.0)
+            paired.annotate(
+                row,
+                (
+                    100 * goal_cell["clean_cost"]["value"],
+                    100 * goal_cell[f"gain_removed/{attacked}"]["value"],
+                ),
+                fontsize=7,
+                xytext=(4, 4),
+                textcoords="offset points",
+            )
     ax.set_xlabel(f"clean {metric} (m)")
     ax.set_ylabel(f"{attacked} {metric} (m)")
     ax.set_title(f"{out['victim']}: clean vs attacked (95 % CI, bootstrap over scenes)", fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7)
+    paired.fill_between(
+        [min(paired.get_xlim()[0], -5.0), 3.0], 50, 100, color="green", alpha=0.08, label="goal"
+    )
+    paired.axhline(0, color="grey", lw=0.8)
+    paired.axvline(0, color="grey", lw=0.8)
+    paired.set_ylim(min(paired.get_ylim()[0], -5), max(paired.get_ylim()[1], 60))
+    paired.set_xlabel(f"clean cost vs Benign (%, {metric})")
+    paired.set_ylabel(f"share of Benign's {attacked} gain removed (%)")
+    paired.set_title("against Benign, paired over the same scenes (95 % CI); shaded: the goal", fontsize=9)
+    paired.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
