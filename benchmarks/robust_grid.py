@@ -500,7 +500,7 @@ def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str
         )
 
     for row, cell in rows.items():
-        seeds = len(cell["none"]["seeds"]) if "seeds" in cell["none"] else len(cell["seeds"])
+        seeds = len(cell["none"]["seeds"])
         bars(
             ax,
             row,
@@ -586,6 +586,11 @@ def _fmt(metric: str, value: float) -> str:
     return f"{100 * value:.1f} %" if metric.startswith(("MR", "ORR")) else f"{value:.3f}"
 
 
+def _percent_ci(e: dict) -> str:
+    """A ratio estimate with its CI, in percent: '+4.4 % [+1.7, +7.3]'."""
+    return f"{100 * e['value']:+.1f} % [{100 * e['lo']:+.1f}, {100 * e['hi']:+.1f}]"
+
+
 def markdown(out: dict) -> str:
     lines = [
         f"# Table C: {out['victim']} (strided val subset, attacked scenes, 30 PGD steps)",
@@ -641,7 +646,7 @@ def markdown(out: dict) -> str:
         ]
         for row, cell in goal_rows.items():
             parts = [
-                f"{100 * e['value']:+.1f} % [{100 * e['lo']:+.1f}, {100 * e['hi']:+.1f}]" if e else "-"
+                _percent_ci(e) if e else "-"
                 for e in [cell.get("clean_cost"), *(cell.get(f"gain_removed/{a}") for a in attacks)]
             ]
             lines.append(f"| {row} | " + " | ".join(parts) + " |")
@@ -656,8 +661,9 @@ def markdown(out: dict) -> str:
     ]
     benign = out["rows"].get("benign", {}).get("train_seconds")
     for row, cell in out["rows"].items():
-        if split_row(row)[1] is not None:
-            lines.append(f"| {row} | - | - (test-time defence on {split_row(row)[0]}'s weights) | - |")
+        trained, defence, _ = split_row(row)
+        if defence is not None:
+            lines.append(f"| {row} | - | - (test-time defence on {trained}'s weights) | - |")
             continue
         ratio = f"{cell['train_seconds'] / benign:.2f}" if benign else "-"
         lines.append(f"| {row} | {cell['optimizer_steps']} | {cell['train_seconds']:.0f} | {ratio} |")
@@ -680,7 +686,7 @@ def augmentation_markdown(out: dict) -> list[str]:
         parts = []
         for attack in columns:
             texts = [
-                f"{100 * e['value']:+.1f} % [{100 * e['lo']:+.1f}, {100 * e['hi']:+.1f}]"
+                _percent_ci(e)
                 for e in (pair["change"].get(f"{attack}/{m}") for m in ("minADE_5", "minFDE_5"))
                 if e
             ]
