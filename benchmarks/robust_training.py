@@ -25,10 +25,14 @@ own (no reconstruction, dynamics or losses) would reach, so `floor_meets_target`
 alone rules the target out (its K-sample forward + input backward costs more than 2/3 of a training step).
 
 The regime options beyond the paper are timed as variants of the adversarial regime (`VARIANTS`: hybrid
-schedule, consistency, adversarial + augmentation, deterministic attack path, and the fast training
-attack of `experiment=rob_ours_fast`: a random start and one sign step of 10x the step size):
-`<variant>_epoch_s` and `<variant>_over_benign`; `fast_over_benign` is the fast recipe's epoch over the
-benign one, beside `adversarial_over_benign` (PGD with --steps steps). Every pass after the first serves
+schedule, consistency, adversarial + augmentation, deterministic attack path, `fgsm_rs` (the fast
+training attack of `experiment=rob_ours_fast`: a random start and one sign step of 10x the step size),
+`tuned` (`rob_ours_tuned`: PGD-10 and the clean loss on every batch), `sparse` / `sparse_fast`
+(`rob_ours_sparse[_fast]`: the tuned hybrid in expectation, PGD-10 / the fast attack on a stratified 21 %
+of the batches, the clean loss on the rest; `<variant>_attacked_batches` says how many of the epoch's
+batches were attacked)): `<variant>_epoch_s` and `<variant>_over_benign`. `fast_over_benign` is the
+epoch of the fast recipe the parity pilot adopted (`fast_recipe`, `FAST_RECIPE`) over the benign one,
+beside `adversarial_over_benign` (PGD with --steps steps, every batch). Every pass after the first serves
 the stage-1 fits from the regime's fit cache (`advdo.fit_cache`), as every training epoch after the
 first does; `adversarial_first_pass_over_benign` is the first pass (all fits made), the cost of a
 one-epoch fine-tuning.
@@ -71,8 +75,13 @@ VARIANTS = {
     "consistency": ["regime.consistency_weight=1.0"],
     "adversarial_augment": ["experiment=rob_ours_aug"],
     "deterministic": ["regime.deterministic_attack=true"],
-    "fast": ["experiment=rob_ours_fast", "regime.attack_steps=1"],
+    "fgsm_rs": ["experiment=rob_ours_fast", "regime.attack_steps=1"],
+    "tuned": ["experiment=rob_ours_tuned"],
+    "sparse": ["experiment=rob_ours_sparse"],
+    "sparse_fast": ["experiment=rob_ours_sparse_fast"],
 }
+# the variant reported as `fast_over_benign`: the fast recipe that the parity pilot adopted
+FAST_RECIPE = "sparse_fast"
 
 
 def epoch_seconds(
@@ -91,6 +100,8 @@ def epoch_seconds(
     rcfg = config([*cfg, f"regime={regime}", *extra])
     L.seed_everything(0)
     module = build_module(rcfg, None)
+    if first is not None and hasattr(module.regime, "attacks_batch"):
+        first["attacked"] = sum(module.regime.attacks_batch((0, i, 0)) for i in range(len(batches)))
     module.train()
     optimizer = torch.optim.Adam(module.predictor.parameters(), lr=1e-3)
 
@@ -197,8 +208,11 @@ def main() -> None:
         )
         for regime in regimes
     }
+    variant_runs = {name: {} for name in args.variants}
     variants = {
-        name: epoch_seconds(base, batches, "adversarial", args.steps, args.repeats, overrides)
+        name: epoch_seconds(
+            base, batches, "adversarial", args.steps, args.repeats, overrides, variant_runs[name]
+        )
         for name, overrides in VARIANTS.items()
         if name in args.variants
     }
@@ -247,6 +261,12 @@ def main() -> None:
         **{f"{name}_epoch_s": s for name, s in variants.items()},
         **{f"{name}_over_benign": s / seconds["benign"] for name, s in variants.items()},
         **{f"{name}_overrides": " ".join(VARIANTS[name]) for name in variants},
+        **{f"{name}_attacked_batches": run["attacked"] for name, run in variant_runs.items()},
+        **(
+            {"fast_recipe": FAST_RECIPE, "fast_over_benign": variants[FAST_RECIPE] / seconds["benign"]}
+            if FAST_RECIPE in variants
+            else {}
+        ),
         **costs,
         "attack_step_over_train_step": costs["attack_step_ms"] / costs["train_step_ms"],
         "predictor_floor_over_train_step": floor,

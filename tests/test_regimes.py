@@ -2,6 +2,7 @@
 the regime, augmentation moves histories along the drawn direction, adversarial validation metrics."""
 
 import json
+import math
 
 import lightning as L
 import pytest
@@ -115,9 +116,16 @@ def test_clean_weight_and_adv_fraction():
     losses, info = never.losses(predictor, batch, (0, 0, 0))
     assert info == {"attacked_batch": 0.0} and torch.equal(losses["loss"], clean)
     half = Adversarial(AdvDO(), adv_fraction=0.3, seed=7)
-    picks = [half.attacks_batch((e, i, 0)) for e in range(4) for i in range(100)]
-    assert picks == [half.attacks_batch((e, i, 0)) for e in range(4) for i in range(100)]
-    assert 0.2 < sum(picks) / len(picks) < 0.4
+    picks = [[half.attacks_batch((e, i, 0)) for i in range(100)] for e in range(4)]
+    assert picks == [[half.attacks_batch((e, i, 0)) for i in range(100)] for e in range(4)]
+    for epoch in picks:  # stratified: any n consecutive batches hold floor(0.3 n) or ceil(0.3 n) attacked
+        for n in (1, 3, 7, 10, 33):
+            for start in range(0, 100 - n):
+                assert math.floor(0.3 * n) <= sum(epoch[start : start + n]) <= math.ceil(0.3 * n)
+    assert len({tuple(epoch) for epoch in picks}) > 1  # each epoch has its own offset
+    assert [half.attacks_batch((0, i, 1)) for i in range(100)] == picks[0]  # the same on every rank
+    other_seed = Adversarial(AdvDO(), adv_fraction=0.3, seed=8)
+    assert any([other_seed.attacks_batch((e, i, 0)) for i in range(100)] != picks[e] for e in range(4))
     rng = torch.get_rng_state()
     half.attacks_batch((0, 1, 0))
     assert torch.equal(torch.get_rng_state(), rng)

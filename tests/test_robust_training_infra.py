@@ -185,7 +185,17 @@ def test_gain_removed_is_the_share_of_the_attack_gain():
 
 
 @pytest.mark.parametrize(
-    "row", ["benign", "rob_ours", "rob_ours_fast", "rob_ours_tuned", "rob_ours_aug", "robusttraj"]
+    "row",
+    [
+        "benign",
+        "rob_ours",
+        "rob_ours_fast",
+        "rob_ours_tuned",
+        "rob_ours_aug",
+        "robusttraj",
+        "rob_ours_sparse",
+        "rob_ours_sparse_fast",
+    ],
 )
 def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_regime(row):
     cfg = compose_config("train", ["victim=trajectron_nuscenes_map", f"experiment={row}"])
@@ -204,6 +214,16 @@ def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_re
         assert (cfg.regime.augmenter is not None) == (row == "rob_ours_aug")  # aug: the only difference
     elif row != "robusttraj":
         assert cfg.get("regime").get("clean_weight", 0.0) == 0.0
+    if row.startswith("rob_ours_sparse"):  # rob_ours_tuned's hybrid in expectation over batches
+        tuned = compose_config("train", ["victim=trajectron_nuscenes_map", "experiment=rob_ours_tuned"])
+        assert cfg.regime.adv_fraction == pytest.approx(1 - tuned.regime.clean_weight)
+        fast = row.endswith("fast")
+        assert (
+            cfg.regime.attack_steps == (1 if fast else 10)
+            and (cfg.attack.get("random_start") is not None) == fast
+        )
+    else:
+        assert cfg.regime.get("adv_fraction", 1.0) == 1.0
 
 
 @pytest.mark.parametrize("victim", ["trajectron_nuscenes_map", "agentformer_small_dlow_nuscenes_map"])

@@ -7,8 +7,8 @@
   returns its final iterate, `attack_iterate=last`, which spares the scoring forwards that best-iterate
   selection needs), then the loss is
   taken on the detached adversarial batch, optionally mixed with the clean loss (`clean_weight`).
-  Which batches are attacked (`adv_fraction`) is drawn from a generator seeded by the batch's position,
-  never from the global RNG.
+  Which batches are attacked (`adv_fraction`, a stratified share of each epoch's batches) follows from an
+  offset seeded by the epoch, never from the global RNG.
 - `Augment`: AdvDO as a model-free data generator (`advdo.augment.DirectionalAugment`); augmented
   histories replace the originals with probability `aug_prob` per eligible agent.
 
@@ -26,6 +26,7 @@ import copy
 import hashlib
 import json
 import logging
+import math
 import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -195,11 +196,18 @@ class Adversarial(Regime):
         self.augmenter, self.aug_prob = augmenter, aug_prob
 
     def attacks_batch(self, key: StepKey) -> bool:
-        """Whether this training batch is attacked: a Bernoulli(adv_fraction) draw seeded by its key."""
-        if self.adv_fraction >= 1.0:
+        """Whether this training batch is attacked: a stratified share `adv_fraction` of each epoch's
+        batches. Batch i of epoch e is attacked when floor((i + 1) p + u_e) > floor(i p + u_e), with the
+        offset u_e ~ U[0, 1) drawn from (seed, epoch): any n consecutive batches hold floor(n p) or
+        ceil(n p) attacked ones (a Bernoulli draw per batch would scatter that count by sqrt(n p (1 - p))),
+        the same on every rank and independent of the global RNG."""
+        p = self.adv_fraction
+        if p >= 1.0:
             return True
-        g = torch.Generator().manual_seed(derive_seed(self.seed, FRACTION, *key[:2]))
-        return bool(torch.rand((), generator=g) < self.adv_fraction)
+        g = torch.Generator().manual_seed(derive_seed(self.seed, FRACTION, key[0]))
+        u = float(torch.rand((), generator=g, dtype=torch.float64))
+        i = key[1]
+        return math.floor((i + 1) * p + u) > math.floor(i * p + u)
 
     def clean_weight_at(self, epoch: int) -> float:
         start = self.clean_weight if self.clean_weight_start is None else self.clean_weight_start
