@@ -546,13 +546,14 @@ def compare(
     root: Path, victim: str, row: str, reference: str, replicates: int = bootstrap.DEFAULT_REPLICATES
 ) -> str:
     """Markdown: `row` - `reference` per attack and metric (means over each row's seeds), paired over the
-    same scenes, 95 % scene-bootstrap CI; e.g. the pilot's fast recipe against PGD-10."""
-    jobs: dict[str, list[dict]] = {row: [], reference: []}
-    for r in finished(root, victim):
-        if r["row"] in jobs:
-            jobs[r["row"]].append(r)
-    if not jobs[row] or not jobs[reference]:
-        raise SystemExit(f"--compare: no finished jobs of {row if not jobs[row] else reference} for {victim}")
+    same scenes, 95 % scene-bootstrap CI; e.g. the pilot's fast recipe against PGD-10. Either may be
+    `<victim>:<row>`, a row of another victim on the same scenes (the AgentFormer pilot's two arms)."""
+    jobs: dict[str, list[dict]] = {}
+    for name in (row, reference):
+        owner, _, wanted = name.rpartition(":")
+        jobs[name] = [r for r in finished(root, owner or victim) if r["row"] == wanted]
+        if not jobs[name]:
+            raise SystemExit(f"--compare: no finished jobs of {wanted} for {owner or victim}")
     lines = [
         f"# {victim}: {row} ({len(jobs[row])} seeds) - {reference} ({len(jobs[reference])} seeds)",
         "",
@@ -578,7 +579,7 @@ def compare(
             cells.append(f"{_fmt(metric, d['value'])} [{_fmt(metric, d['lo'])}, {_fmt(metric, d['hi'])}]")
         lines.append(f"| {attack} | " + " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
-    (root / victim / f"compare_{row}_vs_{reference}.md").write_text(text)
+    (root / victim / f"compare_{row}_vs_{reference}.md".replace(":", "--")).write_text(text)
     return text
 
 
@@ -724,7 +725,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--eval-override", action="append", default=[], help="extra eval.py override")
     parser.add_argument("--table", action="store_true", help="only rebuild the table from finished jobs")
     parser.add_argument(
-        "--compare", nargs=2, metavar=("ROW", "REFERENCE"), help="paired differences of two rows (the pilot)"
+        "--compare",
+        nargs=2,
+        metavar=("ROW", "REFERENCE"),
+        help="paired differences of two rows (the pilot); <victim>:<row> names another victim's row",
     )
     args = parser.parse_args(argv)
     if not (ROOT / "conf" / "victim" / f"{args.victim}.yaml").is_file():

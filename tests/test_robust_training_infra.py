@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -466,6 +467,17 @@ def test_grid_table_pairs_rows_with_benign_on_the_same_scenes(tmp_path):
     assert (tmp_path / victim / "tradeoff.png").stat().st_size > 1000
     text = robust_grid.compare(tmp_path, victim, "rob_ours", "benign", replicates=200)
     assert "| opt_init | -0.500 [" in text and "| none | 0.000 [" in text
+    other = tmp_path / "other_arm" / "rob_ours"  # another victim's row on the same scenes
+    shutil.copytree(tmp_path / victim / "benign", other)
+    for path in other.glob("seed*/result.json"):
+        path.write_text(json.dumps({**json.loads(path.read_text()), "row": "rob_ours"}))
+    text = robust_grid.compare(tmp_path, victim, "rob_ours", "other_arm:rob_ours", replicates=200)
+    assert (
+        "| opt_init | -0.500 [" in text
+        and (tmp_path / victim / "compare_rob_ours_vs_other_arm--rob_ours.md").exists()
+    )
+    with pytest.raises(SystemExit, match="no finished jobs of rob_search for other_arm"):
+        robust_grid.compare(tmp_path, victim, "rob_ours", "other_arm:rob_search", replicates=50)
 
 
 def test_dlow_finetune_predictor_trains_stage_one_too(tmp_path):
