@@ -78,7 +78,8 @@ VARIANTS = {
     "fgsm_rs": ["experiment=rob_ours_fast", "regime.attack_steps=1"],
     "tuned": ["experiment=rob_ours_tuned"],
     "sparse": ["experiment=rob_ours_sparse"],
-    "sparse_fast": ["experiment=rob_ours_sparse_fast"],
+    # a value override beats an experiment's value whatever the order: the fast rows restate their one step
+    "sparse_fast": ["experiment=rob_ours_sparse_fast", "regime.attack_steps=1"],
 }
 # the variant reported as `fast_over_benign`: the fast recipe that the parity pilot adopted
 FAST_RECIPE = "sparse_fast"
