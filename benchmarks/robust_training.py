@@ -31,7 +31,7 @@ training attack of `experiment=rob_ours_fast`: a random start and one sign step 
 (`rob_ours_sparse[_fast]`: the tuned hybrid in expectation, PGD-10 / the fast attack on a stratified 21 %
 of the batches, the clean loss on the rest; `<variant>_attacked_batches` says how many of the epoch's
 batches were attacked)): `<variant>_epoch_s` and `<variant>_over_benign`. `fast_over_benign` is the
-epoch of the fast recipe the parity pilot adopted (`fast_recipe`, `FAST_RECIPE`) over the benign one,
+epoch of the fast recipe under the parity pilot (`fast_recipe`, `FAST_RECIPE`) over the benign one,
 beside `adversarial_over_benign` (PGD with --steps steps, every batch). Every pass after the first serves
 the stage-1 fits from the regime's fit cache (`advdo.fit_cache`), as every training epoch after the
 first does; `adversarial_first_pass_over_benign` is the first pass (all fits made), the cost of a
@@ -81,7 +81,7 @@ VARIANTS = {
     # a value override beats an experiment's value whatever the order: the fast rows restate their one step
     "sparse_fast": ["experiment=rob_ours_sparse_fast", "regime.attack_steps=1"],
 }
-# the variant reported as `fast_over_benign`: the fast recipe that the parity pilot adopted
+# the variant reported as `fast_over_benign`: the fast recipe under the parity pilot (docs/robust_training.md)
 FAST_RECIPE = "sparse_fast"
 
 
