@@ -1,0 +1,4 @@
+- victim=trajectron_nuscenes_map
+- experiment=robusttraj
+- seed=0
+- logger=none
