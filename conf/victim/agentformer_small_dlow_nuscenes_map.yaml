@@ -4,7 +4,8 @@
 # DLow). A victim composes with a Table C row (experiment=benign|rob_ours|...):
 #   python train.py victim=agentformer_small_dlow_nuscenes_map experiment=rob_ours_fast seed=0
 # What is trained: the DLow Q-net (model.finetune_predictor=false, the recipe's stage 2) or stage 1 and the
-# Q-net jointly (true); see docs/robust_training.md for the pilot that chose it. Every row trains the same
+# Q-net jointly (true, the victim agentformer_small_dlow_nuscenes_map_joint); the pilot between the two is in
+# docs/results.md. Every row trains the same
 # optimizer steps (one pass over train:fit) and is validated on train:tune; val is never seen.
 defaults:
   - override /data: nuscenes
@@ -20,7 +21,7 @@ data:
   bucket_by_agents: true
 model:
   diversity_weight: 0.1
-  finetune_predictor: false  # the pilot's choice (docs/robust_training.md); true: stage 1 + Q-net
+  finetune_predictor: false  # the Q-net alone: the pilot's first arm, no robustness (docs/results.md)
   # the release's stage-1 architecture (its stored model_config; tests/test_robust_training_infra.py checks
   # that the two agree)
   predictor:
