@@ -1,0 +1,4 @@
+- victim=agentformer_small_dlow_nuscenes_map_joint
+- experiment=rob_ours_sparse_fast
+- seed=0
+- logger=none
