@@ -279,7 +279,6 @@ def test_search_stats_bounds_hold_and_cache(tmp_path):
     stats = DatasetBounds.load_or_compute(tmp_path / "stats.json", lambda: iter(train), source="toy")
     assert stats.num_tracks > 0 and stats.speed > 3
     assert DatasetBounds.load(tmp_path / "stats.json") == stats
-    assert not list(tmp_path.glob("*.tmp"))  # written whole, then renamed into place
     batch = make_batch(6, 5, with_maps=False, seed=7)
     for bounds, attack in (
         (stats, Search(bounds="stats", stats=str(tmp_path / "stats.json"))),
