@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from advdo.atomic import atomic_write_text
 from advdo.dynamics import MIN_SPEED, interpolate_missing, inverse
 from data.batch import VEHICLE, SceneBatch
 
@@ -194,12 +194,8 @@ class DatasetBounds:
         return cls(**maxima, dt=dt, num_tracks=tracks, source=source)
 
     def save(self, path: str | Path) -> None:
-        """Written to a temporary file and renamed, so a process reading the cache never sees half a file."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(dataclasses.asdict(self), indent=2))
-        tmp.replace(path)
+        """Atomic: a process reading the cache never sees half a file."""
+        atomic_write_text(path, json.dumps(dataclasses.asdict(self), indent=2))
 
     @classmethod
     def load(cls, path: str | Path) -> DatasetBounds:

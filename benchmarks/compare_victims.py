@@ -25,6 +25,7 @@ import numpy as np
 
 from benchmarks.table1 import ATTACKS, load_runs
 from trainers import bootstrap
+from trainers.bootstrap import percent_ci
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_OUT = ROOT / "benchmarks" / "results" / "compare_victims"
@@ -84,10 +85,6 @@ def compare(
     return rows
 
 
-def _pct(e: dict) -> str:
-    return f"{100 * e['value']:+.1f} % [{100 * e['lo']:+.1f}, {100 * e['hi']:+.1f}]"
-
-
 def markdown(name_a: str, name_b: str, rows: dict[str, dict]) -> str:
     lines = [
         f"# {name_a} (a) against {name_b} (b): increase under attack, paired over the same scenes",
@@ -105,8 +102,8 @@ def markdown(name_a: str, name_b: str, rows: dict[str, dict]) -> str:
         for metric, e in metrics.items():
             g = e["gain_difference"]
             lines.append(
-                f"| {attack} | {metric} | {_pct(e['increase_a'])} | {_pct(e['increase_b'])} | "
-                f"{_pct(e['difference'])} | {g['value']:+.3f} [{g['lo']:+.3f}, {g['hi']:+.3f}] | "
+                f"| {attack} | {metric} | {percent_ci(e['increase_a'])} | {percent_ci(e['increase_b'])} | "
+                f"{percent_ci(e['difference'])} | {g['value']:+.3f} [{g['lo']:+.3f}, {g['hi']:+.3f}] | "
                 f"{'yes' if e['significant'] else 'no'} |"
             )
     return "\n".join(lines) + "\n"

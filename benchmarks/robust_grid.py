@@ -41,8 +41,10 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
+from advdo.atomic import atomic_path, atomic_write_text
 from models.checkpoint import load_checkpoint
 from trainers import bootstrap
+from trainers.bootstrap import percent_ci
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_GRID = ROOT / "benchmarks" / "results" / "robust_grid"
@@ -177,17 +179,16 @@ def extract_weights(ckpt_path: Path, out: Path) -> None:
     ckpt = load_checkpoint(ckpt_path, key="robust_grid job checkpoint")
     state = {k: v for k, v in ckpt["state_dict"].items() if k.startswith("predictor.")}
     hparams = {"model_config": ckpt["hyper_parameters"]["model_config"]}
-    tmp = out.with_suffix(".tmp")
-    torch.save(
-        {
-            "state_dict": state,
-            "hyper_parameters": hparams,
-            "epoch": ckpt.get("epoch"),
-            "global_step": ckpt.get("global_step"),
-        },
-        tmp,
-    )
-    tmp.replace(out)
+    with atomic_path(out) as tmp:
+        torch.save(
+            {
+                "state_dict": state,
+                "hyper_parameters": hparams,
+                "epoch": ckpt.get("epoch"),
+                "global_step": ckpt.get("global_step"),
+            },
+            tmp,
+        )
 
 
 def run_job(
@@ -260,7 +261,7 @@ def run_job(
             metrics = json.loads((out / "robustness.json").read_text())[name]
             entry = {"metrics": metrics, "seconds": seconds}
         result["attacks"][attack] = {**entry, "stride": stride, "command": " ".join(command[1:])}
-        result_path.write_text(json.dumps(result, indent=2))  # after every attack: nothing is lost
+        atomic_write_text(result_path, json.dumps(result, indent=2))  # after every attack: nothing is lost
     return result
 
 
@@ -312,7 +313,7 @@ def train(job: Job, d: Path, extra: Sequence[str], log: Path, env: dict[str, str
         "optimizer_steps": steps_done,
         "val": {k: v for k, v in metrics.items() if k.startswith("val")},
     }
-    info_path.write_text(json.dumps(info, indent=2))
+    atomic_write_text(info_path, json.dumps(info, indent=2))
     shutil.rmtree(d / "checkpoints")  # optimizer state is not needed once the weights are out
 
 
@@ -587,11 +588,6 @@ def _fmt(metric: str, value: float) -> str:
     return f"{100 * value:.1f} %" if metric.startswith(("MR", "ORR")) else f"{value:.3f}"
 
 
-def _percent_ci(e: dict) -> str:
-    """A ratio estimate with its CI, in percent: '+4.4 % [+1.7, +7.3]'."""
-    return f"{100 * e['value']:+.1f} % [{100 * e['lo']:+.1f}, {100 * e['hi']:+.1f}]"
-
-
 def markdown(out: dict) -> str:
     lines = [
         f"# Table C: {out['victim']} (strided val subset, attacked scenes, 30 PGD steps)",
@@ -647,7 +643,7 @@ def markdown(out: dict) -> str:
         ]
         for row, cell in goal_rows.items():
             parts = [
-                _percent_ci(e) if e else "-"
+                percent_ci(e) if e else "-"
                 for e in [cell.get("clean_cost"), *(cell.get(f"gain_removed/{a}") for a in attacks)]
             ]
             lines.append(f"| {row} | " + " | ".join(parts) + " |")
@@ -687,7 +683,7 @@ def augmentation_markdown(out: dict) -> list[str]:
         parts = []
         for attack in columns:
             texts = [
-                _percent_ci(e)
+                percent_ci(e)
                 for e in (pair["change"].get(f"{attack}/{m}") for m in ("minADE_5", "minFDE_5"))
                 if e
             ]

@@ -11,7 +11,6 @@ import hashlib
 import inspect
 import json
 import logging
-import os
 import pickle
 from pathlib import Path
 from typing import Any, Protocol
@@ -22,6 +21,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig
 from torch.utils.data import DataLoader, SequentialSampler
 
+from advdo.atomic import atomic_path
 from data.scenes import BucketBatchSampler, MapStore, Record, SceneArrays, SceneDataset
 from data.tables import DataError
 
@@ -77,10 +77,8 @@ def load_split(source: Source, split: str, cache_dir: str | Path | None) -> Scen
         path.parent.mkdir(parents=True, exist_ok=True)
         for stale in path.parent.glob(f"{source.name}-{split}-*.pkl"):
             stale.unlink(missing_ok=True)
-        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # unique: DDP ranks may write at once
-        with tmp.open("wb") as fh:
+        with atomic_path(path) as tmp, tmp.open("wb") as fh:  # DDP ranks may write at once
             pickle.dump((arrays, maps), fh, protocol=pickle.HIGHEST_PROTOCOL)
-        tmp.replace(path)
     return SceneDataset(arrays, dt=source.dt, maps=maps, name=f"{source.name}/{split}", **extra)
 
 

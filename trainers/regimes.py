@@ -27,7 +27,6 @@ import hashlib
 import json
 import logging
 import math
-import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -397,9 +396,7 @@ def dataset_bounds(datamodule, data_cfg: DictConfig, cache_dir: str | Path) -> P
     with isolate_rng():
         loader = DataLoader(no_maps, batch_size=256, shuffle=False, collate_fn=no_maps.collate)
         bounds = DatasetBounds.from_batches(loader, source=ds.name)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")  # unique per process (DDP ranks, parallel jobs)
-    bounds.save(tmp)
-    tmp.replace(path)  # atomic: DDP ranks may compute it at the same time
+    bounds.save(path)  # atomic: DDP ranks and parallel jobs may compute it at the same time
     return path
 
 

@@ -30,6 +30,7 @@ from typing import Any
 
 import torch
 
+from advdo.atomic import atomic_path
 from models.checkpoint import CheckpointError, load_checkpoint, predictor_state, stored_model_config
 
 # 2: `notes` and `commit` / `dirty` (1: the command held the notes, no commit)
@@ -131,7 +132,8 @@ def release(
     }
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(out, out_path)
+    with atomic_path(out_path) as tmp:
+        torch.save(out, tmp)
     record_sum(out_path)
     return out_path
 
