@@ -83,7 +83,11 @@ def paper_numbers(victim: str) -> dict:
 
 
 # the parameter that `<row>+<defence>@<value>` sets, per conf/defence option
-DEFENCE_PARAMETER = {"randomized_smoothing": "sigma", "trajectory_smoothing": "detect_threshold"}
+DEFENCE_PARAMETER = {
+    "randomized_smoothing": "sigma",
+    "randomized_smoothing_n4": "sigma",
+    "trajectory_smoothing": "detect_threshold",
+}
 # evaluated on every K-th record of each scene instead of --stride (the adaptive evaluation costs about
 # 40 paper-setting attacks: every 8th record, still all 185 val scenes)
 ATTACK_STRIDE = {"adaptive": 8}

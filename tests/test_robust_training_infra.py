@@ -21,7 +21,7 @@ from trainers import bootstrap
 from trainers.regimes import build_regime
 
 from .factories import make_batch
-from .helpers import compose_config
+from .helpers import CONF, compose_config
 
 
 def _with_ids(batch, names=None, frame=0):
@@ -377,6 +377,14 @@ def test_grid_defended_row_evaluates_the_undefended_rows_weights_under_the_defen
     for bad in ("benign+no_such_defence:0", "benign+trajectory_smoothing@x:0", "nope+trajectory_smoothing"):
         with pytest.raises(SystemExit):
             robust_grid.parse_jobs(job.victim, [bad])
+
+
+@pytest.mark.parametrize("defence", sorted(p.stem for p in (CONF / "defence").glob("*.yaml")))
+def test_every_defence_option_names_the_parameter_its_grid_rows_set(defence):
+    """`<row>+<defence>@<value>` sets DEFENCE_PARAMETER[defence]: each conf/defence option needs one, and
+    it must be a key of the composed defence (so `@<value>` cannot set a key the defence ignores)."""
+    cfg = compose_config("eval", [f"defence={defence}"])
+    assert robust_grid.DEFENCE_PARAMETER[defence] in cfg.defence
 
 
 def test_grid_goal_is_the_share_of_benigns_attack_gain_removed_and_the_clean_cost(tmp_path):

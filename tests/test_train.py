@@ -14,6 +14,7 @@ TRAINABLE = sorted(
     p.stem for p in (CONF / "model").glob("*.yaml") if p.stem not in {"constant_velocity", "agentformer_dlow"}
 )
 TINY = ["data.num_train=24", "data.num_val=8", "data.num_test=8", "data.batch_size=8", "logger=none"]
+NO_ATTACKS = ["robustness.attacks=[]"]  # the post-test attack table: test_default_run_writes_outputs...
 # model=custom (docs/own_predictor.md) names no class: a built-in one stands in
 CUSTOM = {"custom": ["model._target_=models.lstm.LSTMPredictor"]}
 
@@ -39,7 +40,14 @@ def test_fast_dev_run_adversarial_training(model, tmp_path):
 def test_dlow_stage_trains_on_a_stage1_checkpoint(tmp_path):
     stage1 = compose_config(
         "train",
-        ["model=agentformer_small", "regime=benign", "trainer.max_epochs=1", *TINY],
+        [
+            "model=agentformer_small",
+            "regime=benign",
+            "trainer.max_epochs=1",
+            "test=false",
+            *TINY,
+            *NO_ATTACKS,
+        ],
         output_dir=tmp_path / "s1",
     )
     train(stage1)
@@ -52,6 +60,7 @@ def test_dlow_stage_trains_on_a_stage1_checkpoint(tmp_path):
             "model.qnet_mlp=[32]",
             "debug=fast_dev_run",
             *TINY,
+            *NO_ATTACKS,
         ],
         output_dir=tmp_path / "s2",
     )
@@ -81,6 +90,9 @@ def test_default_run_writes_outputs_and_metric_keys(tmp_path):
         assert key in saved, key
     assert (tmp_path / "checkpoints" / "last.ckpt").is_file()
     assert list((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    table = json.loads((tmp_path / "robustness.json").read_text())  # the default post-test attacks
+    assert set(table) == {"none", "search", "advdo_opt_init"}
+    assert table["advdo_opt_init"]["minADE_5"] > table["none"]["minADE_5"]
 
 
 @pytest.mark.slow
