@@ -196,6 +196,7 @@ def test_gain_removed_is_the_share_of_the_attack_gain():
         "robusttraj",
         "rob_ours_sparse",
         "rob_ours_sparse_fast",
+        "rob_ours_tuned_x3",
     ],
 )
 def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_regime(row):
@@ -210,9 +211,11 @@ def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_re
     if row == "rob_ours_fast":
         assert cfg.regime.attack_steps == 1 and list(cfg.attack.random_start) == [1.0, 0.05]
         assert cfg.attack.acc_step == pytest.approx(1.0)
-    if row in ("rob_ours_tuned", "rob_ours_aug"):  # the sweep's clean weight on the paper's PGD-10
+    if row in ("rob_ours_tuned", "rob_ours_aug", "rob_ours_tuned_x3"):  # the sweep's w on PGD-10
         assert cfg.regime.clean_weight == pytest.approx(0.79) and cfg.regime.attack_steps == 10
         assert (cfg.regime.augmenter is not None) == (row == "rob_ours_aug")  # aug: the only difference
+        steps = (0.3, 0.03) if row == "rob_ours_tuned_x3" else (0.1, 0.01)  # x3: the training attack's
+        assert (cfg.attack.acc_step, cfg.attack.curvature_step) == pytest.approx(steps)
     elif row != "robusttraj":
         assert cfg.get("regime").get("clean_weight", 0.0) == 0.0
     if row.startswith("rob_ours_sparse"):  # rob_ours_tuned's hybrid in expectation over batches
