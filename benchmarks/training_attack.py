@@ -1,0 +1,113 @@
+"""How much the training attack raises the training loss: clean vs adversarial loss terms; JSON.
+
+python -m benchmarks.training_attack                     # the LSTM on the generator (untrained)
+python -m benchmarks.training_attack --victim agentformer_small_dlow_nuscenes_map_joint --batches 3 \
+    --batch 16 --steps 10 --step-scale 1 3
+
+A robust fine-tuning that does not move the model has two suspects: examples too weak to matter to the
+loss, or an optimisation that does not follow them. This separates the two. For a `--victim` (a
+conf/victim option: its release as `init_ckpt`, its train:fit split) it builds the Rob-ours regime of
+`train.py victim=<victim> experiment=rob_ours` and, in training mode as a training step runs, computes
+on the first --batches x --batch records of the training split (unshuffled, no rotation augmentation)
+every term of the predictor's loss on the clean batch and on the training attack's batch, under the
+same seed so that the latent draws and dropout masks match. Per PGD step count (--steps) and step-size scale
+(--step-scale: the attack's acc_step and curvature_step times s), it reports each term's mean over the
+batches, clean and adversarial, their ratio, and the batches' attacked scenes. Without --victim the
+same runs on the default config (the LSTM on the generator, untrained).
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+from pathlib import Path
+
+import lightning as L
+import torch
+from hydra import compose, initialize_config_dir
+
+from benchmarks.report import emit_json
+from data.datamodule import datamodule_from_config
+from train import build_module, init_weights
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+
+
+def config(overrides: list[str]):
+    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+        return compose(config_name="train", overrides=overrides)
+
+
+def loss_terms(module, batch, seed: int) -> dict[str, float]:
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        return {k: float(v) for k, v in module.predictor.loss(batch).items()}
+
+
+def measure(overrides: list[str], batches: int, steps: int, scale: float) -> dict:
+    """Clean and adversarial loss terms of the training attack with `steps` PGD steps at `scale` x its
+    step sizes, over the first `batches` training batches."""
+    cfg = config([*overrides, "experiment=rob_ours", f"regime.attack_steps={steps}"])
+    cfg.attack.acc_step = float(cfg.attack.acc_step) * scale
+    cfg.attack.curvature_step = float(cfg.attack.curvature_step) * scale
+    datamodule = datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=0)
+    L.seed_everything(0)  # the same initial weights for every run (without a release to start from)
+    module = build_module(cfg, datamodule)
+    if cfg.get("init_ckpt"):
+        init_weights(module, cfg.init_ckpt, data_cfg=cfg.data)
+    module.train()
+    dataset = datamodule.dataset("train")
+    size = cfg.data.batch_size
+    clean: dict[str, float] = {}
+    adversarial: dict[str, float] = {}
+    attacked = scenes = 0
+    for i in range(batches):
+        batch = dataset.collate([dataset[j] for j in range(i * size, min((i + 1) * size, len(dataset)))])
+        result = module.regime.step_attack((0, i, 0))(module.predictor, batch)
+        adv = result.batch
+        adv_batch = adv.replace(hist=adv.hist.detach(), heading=adv.heading.detach())
+        for totals, b in ((clean, batch), (adversarial, adv_batch)):
+            for name, value in loss_terms(module, b, seed=i).items():
+                totals[name] = totals.get(name, 0.0) + value / batches
+        attacked += int(result.attacked.sum())
+        scenes += batch.batch_size
+    return {
+        "steps": steps,
+        "step_scale": scale,
+        "attacked_scenes": attacked,
+        "scenes": scenes,
+        "clean": clean,
+        "adversarial": adversarial,
+        "adversarial_over_clean": {k: adversarial[k] / clean[k] for k in clean if clean[k] != 0},
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--victim", default=None, help="a conf/victim option (its release and train:fit)")
+    parser.add_argument("--batches", type=int, default=3)
+    parser.add_argument("--batch", type=int, default=16, help="scenes per batch")
+    parser.add_argument("--steps", type=int, nargs="+", default=[10], help="PGD steps of the training attack")
+    parser.add_argument("--step-scale", type=float, nargs="+", default=[1.0], help="x its step sizes")
+    parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
+    args = parser.parse_args(argv)
+    if args.victim is not None and not (CONF / "victim" / f"{args.victim}.yaml").is_file():
+        options = sorted(p.stem for p in (CONF / "victim").glob("*.yaml"))
+        raise SystemExit(f"--victim {args.victim!r}: no conf/victim/{args.victim}.yaml; options: {options}")
+    overrides = [*([f"victim={args.victim}"] if args.victim else []), f"data.batch_size={args.batch}"]
+    runs = [measure(overrides, args.batches, k, s) for k in args.steps for s in args.step_scale]
+    result = {
+        "victim": args.victim or "default (LSTM, generator)",
+        "batches": args.batches,
+        "batch": args.batch,
+        "runs": runs,
+        "torch": torch.__version__,
+        "machine": platform.machine(),
+        "threads": torch.get_num_threads(),
+    }
+    emit_json(result, args.out)
+    return result
+
+
+if __name__ == "__main__":
+    main()

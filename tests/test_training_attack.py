@@ -1,0 +1,29 @@
+"""benchmarks.training_attack: the training attack's effect on the training loss, measured honestly."""
+
+import pytest
+
+from benchmarks import training_attack
+
+
+@pytest.fixture(scope="module")
+def runs():
+    args = ["--steps", "0", "3", "--batches", "1", "--batch", "8"]
+    return {r["steps"]: r for r in training_attack.main(args)["runs"]}
+
+
+def test_zero_steps_leave_every_loss_term_as_it_was(runs):
+    assert runs[0]["adversarial"] == runs[0]["clean"]
+
+
+def test_the_attack_raises_the_loss_and_both_runs_start_from_the_same_weights(runs):
+    assert runs[3]["clean"] == pytest.approx(runs[0]["clean"])  # same model, batch and seed
+    assert runs[3]["attacked_scenes"] > 0
+    assert runs[3]["adversarial"]["loss"] > runs[3]["clean"]["loss"]
+    assert runs[3]["adversarial_over_clean"]["loss"] == pytest.approx(
+        runs[3]["adversarial"]["loss"] / runs[3]["clean"]["loss"]
+    )
+
+
+def test_an_unknown_victim_is_named():
+    with pytest.raises(SystemExit, match="no conf/victim/nope.yaml"):
+        training_attack.main(["--victim", "nope"])
