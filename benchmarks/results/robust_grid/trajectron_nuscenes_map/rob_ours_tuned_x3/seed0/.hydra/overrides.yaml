@@ -1,0 +1,4 @@
+- victim=trajectron_nuscenes_map
+- experiment=rob_ours_tuned_x3
+- seed=0
+- logger=none
