@@ -490,7 +490,9 @@ def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str
     import matplotlib.pyplot as plt
 
     fig, (ax, paired) = plt.subplots(1, 2, figsize=(12, 4.8))
-    colors = dict(zip(rows, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3, strict=False))
+    # tab20 and a marker per ten rows: no two rows of a grid (13 and counting) share colour and marker
+    palette = plt.get_cmap("tab20").colors
+    styles = {row: (palette[i % len(palette)], "osD^v"[(i // 10) % 5]) for i, row in enumerate(rows)}
 
     def bars(axis, row, x, y, scale=1.0, label=None):
         axis.errorbar(
@@ -498,9 +500,9 @@ def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str
             scale * y["value"],
             xerr=[[scale * (x["value"] - x["lo"])], [scale * (x["hi"] - x["value"])]],
             yerr=[[scale * (y["value"] - y["lo"])], [scale * (y["hi"] - y["value"])]],
-            fmt="o",
+            fmt=styles[row][1],
             capsize=3,
-            color=colors[row],
+            color=styles[row][0],
             label=label,
         )
 
