@@ -24,18 +24,11 @@ from pathlib import Path
 
 import lightning as L
 import torch
-from hydra import compose, initialize_config_dir
 
 from benchmarks.report import emit_json
+from benchmarks.robust_training import CONF, config
 from data.datamodule import datamodule_from_config
 from train import build_module, init_weights
-
-CONF = Path(__file__).resolve().parents[1] / "conf"
-
-
-def config(overrides: list[str]):
-    with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
-        return compose(config_name="train", overrides=overrides)
 
 
 def loss_terms(module, batch, seed: int) -> dict[str, float]:
@@ -44,13 +37,12 @@ def loss_terms(module, batch, seed: int) -> dict[str, float]:
         return {k: float(v) for k, v in module.predictor.loss(batch).items()}
 
 
-def measure(overrides: list[str], batches: int, steps: int, scale: float) -> dict:
+def measure(overrides: list[str], datamodule, batches: int, steps: int, scale: float) -> dict:
     """Clean and adversarial loss terms of the training attack with `steps` PGD steps at `scale` x its
-    step sizes, over the first `batches` training batches."""
+    step sizes, over the first `batches` training batches of `datamodule` (built from `overrides`)."""
     cfg = config([*overrides, "experiment=rob_ours", f"regime.attack_steps={steps}"])
     cfg.attack.acc_step = float(cfg.attack.acc_step) * scale
     cfg.attack.curvature_step = float(cfg.attack.curvature_step) * scale
-    datamodule = datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=0)
     L.seed_everything(0)  # the same initial weights for every run (without a release to start from)
     module = build_module(cfg, datamodule)
     if cfg.get("init_ckpt"):
@@ -95,7 +87,9 @@ def main(argv: list[str] | None = None) -> dict:
         options = sorted(p.stem for p in (CONF / "victim").glob("*.yaml"))
         raise SystemExit(f"--victim {args.victim!r}: no conf/victim/{args.victim}.yaml; options: {options}")
     overrides = [*([f"victim={args.victim}"] if args.victim else []), f"data.batch_size={args.batch}"]
-    runs = [measure(overrides, args.batches, k, s) for k in args.steps for s in args.step_scale]
+    base = config([*overrides, "experiment=rob_ours"])  # the runs differ in the attack only: load data once
+    datamodule = datamodule_from_config(base.data, base.paths.cache_dir, seed=0)
+    runs = [measure(overrides, datamodule, args.batches, k, s) for k in args.steps for s in args.step_scale]
     result = {
         "victim": args.victim or "default (LSTM, generator)",
         "batches": args.batches,
