@@ -57,9 +57,8 @@ def interval(values: np.ndarray, level: float = 0.95) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
-def percent_ci(estimate: Mapping[str, float]) -> str:
+def percent_ci(e: Mapping[str, float]) -> str:
     """A ratio estimate ({value, lo, hi}, as fractions) with its CI, in percent: '+4.4 % [+1.7, +7.3]'."""
-    e = estimate
     return f"{100 * e['value']:+.1f} % [{100 * e['lo']:+.1f}, {100 * e['hi']:+.1f}]"
 
 

@@ -131,8 +131,7 @@ def release(
         },
     }
     out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out_path) as tmp:
+    with atomic_path(out_path) as tmp:  # creates the folder too
         torch.save(out, tmp)
     record_sum(out_path)
     return out_path
