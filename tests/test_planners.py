@@ -189,8 +189,9 @@ def test_planners_never_read_the_logged_speed(name):
     for start, replan in LOOPS.values():
         runs = [simulate(w, Extrapolating(), PLANNERS[name](), start, T, replan, 3).states for w in worlds]
         # the two routes' samples differ by rounding (their logs have other segments), which the MPC's
-        # Adam steps amplify to centimetres; a planner that reads the logged speed differs by metres
-        assert torch.allclose(runs[0], runs[1], atol=0.1), (start, float((runs[0] - runs[1]).abs().max()))
+        # Adam steps amplify to up to 0.16 m (depending on the CPU's vector path); a planner that reads
+        # the logged speed differs by metres
+        assert torch.allclose(runs[0], runs[1], atol=0.5), (start, float((runs[0] - runs[1]).abs().max()))
         assert float(runs[0][0, -1, 3]) > 4.0  # it drove on behind the leader, not stopping as one log did
 
 
