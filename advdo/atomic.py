@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import secrets
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -20,14 +21,25 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp = Path(name)
+    tmp = _create_unique(path)
     try:
         yield tmp
         tmp.replace(path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def _create_unique(path: Path) -> Path:
+    """Create an empty temporary file beside `path` with the permissions a plain `open` would give it
+    (0666 less the umask; `tempfile.mkstemp` gives 0600, unreadable to the others sharing a cache or a
+    release), named for this process and thread plus a random part, and never one that exists."""
+    while True:
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.{secrets.token_hex(4)}.tmp")
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            continue
+        return tmp
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

@@ -1,5 +1,7 @@
 """advdo.atomic: a reader sees the old file or the new one, never a half-written one."""
 
+import os
+import stat
 import threading
 
 import pytest
@@ -25,6 +27,18 @@ def test_a_finished_write_replaces_the_file_and_leaves_no_temporary(tmp_path):
     atomic_write_text(target, "second")
     assert target.read_text() == "second"
     assert sorted(p.name for p in target.parent.iterdir()) == ["result.json"]
+
+
+def test_written_files_get_the_permissions_of_a_plain_write(tmp_path):
+    """Caches and releases are shared: an atomic write must not leave a file only its owner can read."""
+    old = os.umask(0o022)
+    try:
+        atomic_write_text(tmp_path / "atomic.json", "x")
+        (tmp_path / "plain.json").write_text("x")
+    finally:
+        os.umask(old)
+    mode = stat.S_IMODE((tmp_path / "atomic.json").stat().st_mode)
+    assert mode == stat.S_IMODE((tmp_path / "plain.json").stat().st_mode) == 0o644
 
 
 def test_concurrent_writers_get_their_own_temporaries(tmp_path):

@@ -29,6 +29,7 @@ PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
 RELEASES = {
     "agentformer_small_dlow_nuscenes_map": "models.dlow.AgentFormerDLow",
     "trajectron_nuscenes_map": "models.trajectron.Trajectron",
+    "trajectron_nuscenes_nomap": "models.trajectron.Trajectron",  # the paper's no-map Trajectron++
     "trajectron_nuscenes_map_benign": "models.trajectron.Trajectron",  # Table C's Benign control
     "trajectron_nuscenes_map_rob_ours": "models.trajectron.Trajectron",  # Table C's Rob-ours, seed 0
     "trajectron_nuscenes_map_aug": "models.trajectron.Trajectron",  # Table C's Aug-AdvDO, seed 0
