@@ -3,6 +3,7 @@
 python -m benchmarks.training_attack                     # the LSTM on the generator (untrained)
 python -m benchmarks.training_attack --victim agentformer_small_dlow_nuscenes_map_joint --batches 3 \
     --batch 16 --steps 10 --step-scale 1 3
+python -m benchmarks.training_attack --victim <v> --init-ckpt <grid>/<v>/<row>/seed0/weights.ckpt  # a row
 
 A robust fine-tuning that does not move the model has two suspects: examples too weak to matter to the
 loss, or an optimisation that does not follow them. This separates the two. For a `--victim` (a
@@ -77,6 +78,12 @@ def measure(overrides: list[str], datamodule, batches: int, steps: int, scale: f
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--victim", default=None, help="a conf/victim option (its release and train:fit)")
+    parser.add_argument(
+        "--init-ckpt",
+        default=None,
+        help="weights to measure instead of the victim's release, e.g. a grid job's weights.ckpt: does a "
+        "robust row's adversarial training loss fall below its Benign control's on the same batches?",
+    )
     parser.add_argument("--batches", type=int, default=3)
     parser.add_argument("--batch", type=int, default=16, help="scenes per batch")
     parser.add_argument("--steps", type=int, nargs="+", default=[10], help="PGD steps of the training attack")
@@ -87,11 +94,16 @@ def main(argv: list[str] | None = None) -> dict:
         options = sorted(p.stem for p in (CONF / "victim").glob("*.yaml"))
         raise SystemExit(f"--victim {args.victim!r}: no conf/victim/{args.victim}.yaml; options: {options}")
     overrides = [*([f"victim={args.victim}"] if args.victim else []), f"data.batch_size={args.batch}"]
+    if args.init_ckpt is not None:
+        if not Path(args.init_ckpt).is_file():
+            raise SystemExit(f"--init-ckpt {args.init_ckpt!r}: no such file")
+        overrides.append(f"init_ckpt='{Path(args.init_ckpt).resolve()}'")
     base = config([*overrides, "experiment=rob_ours"])  # the runs differ in the attack only: load data once
     datamodule = datamodule_from_config(base.data, base.paths.cache_dir, seed=0)
     runs = [measure(overrides, datamodule, args.batches, k, s) for k in args.steps for s in args.step_scale]
     result = {
         "victim": args.victim or "default (LSTM, generator)",
+        "init_ckpt": args.init_ckpt,
         "batches": args.batches,
         "batch": args.batch,
         "runs": runs,

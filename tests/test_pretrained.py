@@ -64,6 +64,9 @@ def test_every_release_is_there_small_and_documented():
         assert re.fullmatch(r"[0-9a-f]{40}", meta["commit"])
         assert ckpt["hyper_parameters"]["model_config"]["_target_"] == target
         assert not ckpt["hyper_parameters"]["model_config"].get("predictor_ckpt")  # no file of a run dir
+        if "_map" in name or "_nomap" in name:  # the paper's two versions of each model: the name says which
+            config = ckpt["hyper_parameters"]["model_config"]
+            assert (config.get("predictor") or config)["use_map"] is ("nomap" not in name), name
         assert name in readme
         predictor, _ = load_predictor(path)
         assert type(predictor).__name__ == target.rsplit(".", 1)[1]

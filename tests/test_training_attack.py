@@ -27,3 +27,25 @@ def test_the_attack_raises_the_loss_and_both_runs_start_from_the_same_weights(ru
 def test_an_unknown_victim_is_named():
     with pytest.raises(SystemExit, match="no conf/victim/nope.yaml"):
         training_attack.main(["--victim", "nope"])
+
+
+def test_init_ckpt_measures_the_given_weights(runs, tmp_path):
+    """A robust row is compared with its Benign control by measuring each one's weights: --init-ckpt
+    must replace the weights the runs start from (here: the default model's, halved)."""
+    import lightning as L
+    import torch
+
+    from benchmarks.robust_training import config
+    from data.datamodule import datamodule_from_config
+    from train import build_module
+
+    cfg = config(["data.batch_size=8", "experiment=rob_ours"])
+    L.seed_everything(0)
+    module = build_module(cfg, datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=0))
+    halved = {f"predictor.{k}": v * 0.5 for k, v in module.predictor.state_dict().items()}
+    torch.save({"state_dict": halved}, tmp_path / "halved.ckpt")
+    args = ["--steps", "0", "--batches", "1", "--batch", "8", "--init-ckpt", str(tmp_path / "halved.ckpt")]
+    (run,) = training_attack.main(args)["runs"]
+    assert run["clean"]["loss"] != pytest.approx(runs[0]["clean"]["loss"])
+    with pytest.raises(SystemExit, match="--init-ckpt 'missing.ckpt': no such file"):
+        training_attack.main(["--init-ckpt", "missing.ckpt"])
