@@ -11,7 +11,7 @@ import torch
 
 from data.datamodule import load_split
 from data.eth_ucy import EthUcySource
-from models.checkpoint import CheckpointError, load_checkpoint
+from models.checkpoint import CheckpointError, instantiate_predictor, load_checkpoint
 from models.constant_velocity import ConstantVelocity
 from trainers.metrics import TrajectoryMetrics
 from trainers.module import load_predictor
@@ -28,6 +28,7 @@ from trainers.release import (
 PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
 RELEASES = {
     "agentformer_small_dlow_nuscenes_map": "models.dlow.AgentFormerDLow",
+    "agentformer_small_dlow_nuscenes_nomap": "models.dlow.AgentFormerDLow",  # the paper's no-map AgentFormer
     "trajectron_nuscenes_map": "models.trajectron.Trajectron",
     "trajectron_nuscenes_nomap": "models.trajectron.Trajectron",  # the paper's no-map Trajectron++
     "trajectron_nuscenes_map_benign": "models.trajectron.Trajectron",  # Table C's Benign control
@@ -118,9 +119,17 @@ def test_release_records_notes_metrics_commit_and_its_hash(tmp_path):
     assert read_sums(out.parent / SUMS) == {"x.ckpt": sha256(out)}
 
 
-def release_vs_constant_velocity(name: str, batches: list, k: int) -> dict[str, float]:
-    """minADE_k of the release and of constant velocity over the same batches (seeded alike)."""
+def release_vs_constant_velocity(name: str, batches: list, k: int, trained: bool = True) -> dict[str, float]:
+    """minADE_k of the release (or, `trained=False`, of its architecture freshly initialised) and of
+    constant velocity over the same batches (seeded alike)."""
     predictor, _ = load_predictor(PRETRAINED / f"{name}.ckpt")
+    if not trained:
+        torch.manual_seed(0)
+        predictor = instantiate_predictor(
+            load_checkpoint(PRETRAINED / f"{name}.ckpt")["hyper_parameters"]["model_config"]
+        )
+        if hasattr(predictor, "predictor_loaded"):  # DLow: its untrained stage 1 stands in for a trained one
+            predictor.predictor_loaded.fill_(True)
     predictor.eval()
     scores = {}
     for label, model in (("model", predictor), ("cv", ConstantVelocity(12, k))):
@@ -139,6 +148,15 @@ def test_release_beats_constant_velocity_on_real_val(name, nuscenes_val):
     batch = nuscenes_val.collate(list(range(0, 3790, 60)))  # 64 scenes spread over the split
     scores = release_vs_constant_velocity(name, [batch], k=5)
     assert scores["model"] < 0.8 * scores["cv"], scores
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("name", [n for n in sorted(RELEASES) if n.endswith(("_map", "_nomap"))])
+def test_the_bar_fails_an_untrained_model_of_the_release_architecture(name, nuscenes_val):
+    """The test above earns its place: the same architecture, untrained, does not pass it."""
+    batch = nuscenes_val.collate(list(range(0, 3790, 60)))
+    scores = release_vs_constant_velocity(name, [batch], k=5, trained=False)
+    assert scores["model"] >= 0.8 * scores["cv"], scores
 
 
 @pytest.mark.real_data
