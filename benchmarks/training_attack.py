@@ -5,12 +5,16 @@ python -m benchmarks.training_attack --victim agentformer_small_dlow_nuscenes_ma
     --batch 16 --steps 10 --step-scale 1 3
 python -m benchmarks.training_attack --victim <v> --init-ckpt <grid>/<v>/<row>/seed0/weights.ckpt  # a row
 
-A robust fine-tuning that does not move the model has two suspects: examples too weak to matter to the
-loss, or an optimisation that does not follow them. This separates the two. For a `--victim` (a
+A robust fine-tuning that does not move the model has three suspects: examples too weak to matter to the
+loss, an optimisation that does not follow them, or a fit to the training records that does not carry
+over to other records. This separates them: the release's ratio for the first, a row's own weights
+(--init-ckpt) against its Benign control's on the training records for the second, the same on
+validation records (--split val) for the third. For a `--victim` (a
 conf/victim option: its release as `init_ckpt`, its train:fit split) it builds the Rob-ours regime of
 `train.py victim=<victim> experiment=rob_ours` and, in training mode as a training step runs, computes
 on the first --batches x --batch records of the training split (unshuffled, no rotation augmentation)
-every term of the predictor's loss on the clean batch and on the training attack's batch, under the
+every term of the predictor's loss on the clean batch and on the training attack's batch (or, with
+`--split val`, on the first records of the victim's validation split, which no row trained on), under the
 same seed so that the latent draws and dropout masks match. Per PGD step count (--steps) and step-size scale
 (--step-scale: the attack's acc_step and curvature_step times s), it reports each term's mean over the
 batches, clean and adversarial, their ratio, and the batches' attacked scenes. Without --victim the
@@ -38,9 +42,11 @@ def loss_terms(module, batch, seed: int) -> dict[str, float]:
         return {k: float(v) for k, v in module.predictor.loss(batch).items()}
 
 
-def measure(overrides: list[str], datamodule, batches: int, steps: int, scale: float) -> dict:
+def measure(
+    overrides: list[str], datamodule, batches: int, steps: int, scale: float, split: str = "train"
+) -> dict:
     """Clean and adversarial loss terms of the training attack with `steps` PGD steps at `scale` x its
-    step sizes, over the first `batches` training batches of `datamodule` (built from `overrides`)."""
+    step sizes, over the first `batches` batches of `datamodule`'s `split` (built from `overrides`)."""
     cfg = config([*overrides, "experiment=rob_ours", f"regime.attack_steps={steps}"])
     cfg.attack.acc_step = float(cfg.attack.acc_step) * scale
     cfg.attack.curvature_step = float(cfg.attack.curvature_step) * scale
@@ -49,7 +55,7 @@ def measure(overrides: list[str], datamodule, batches: int, steps: int, scale: f
     if cfg.get("init_ckpt"):
         init_weights(module, cfg.init_ckpt, data_cfg=cfg.data)
     module.train()
-    dataset = datamodule.dataset("train")
+    dataset = datamodule.dataset(split)
     size = cfg.data.batch_size
     clean: dict[str, float] = {}
     adversarial: dict[str, float] = {}
@@ -65,6 +71,7 @@ def measure(overrides: list[str], datamodule, batches: int, steps: int, scale: f
         attacked += int(result.attacked.sum())
         scenes += batch.batch_size
     return {
+        "split": split,
         "steps": steps,
         "step_scale": scale,
         "attacked_scenes": attacked,
@@ -88,6 +95,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--batch", type=int, default=16, help="scenes per batch")
     parser.add_argument("--steps", type=int, nargs="+", default=[10], help="PGD steps of the training attack")
     parser.add_argument("--step-scale", type=float, nargs="+", default=[1.0], help="x its step sizes")
+    parser.add_argument(
+        "--split",
+        choices=["train", "val"],
+        default="train",
+        help="train: the records the rows trained on; val: the victim's validation split (train:tune for "
+        "the grid's victims), records no row trained on",
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = parser.parse_args(argv)
     if args.victim is not None and not (CONF / "victim" / f"{args.victim}.yaml").is_file():
@@ -100,10 +114,15 @@ def main(argv: list[str] | None = None) -> dict:
         overrides.append(f"init_ckpt='{Path(args.init_ckpt).resolve()}'")
     base = config([*overrides, "experiment=rob_ours"])  # the runs differ in the attack only: load data once
     datamodule = datamodule_from_config(base.data, base.paths.cache_dir, seed=0)
-    runs = [measure(overrides, datamodule, args.batches, k, s) for k in args.steps for s in args.step_scale]
+    runs = [
+        measure(overrides, datamodule, args.batches, k, s, args.split)
+        for k in args.steps
+        for s in args.step_scale
+    ]
     result = {
         "victim": args.victim or "default (LSTM, generator)",
         "init_ckpt": args.init_ckpt,
+        "split": args.split,
         "batches": args.batches,
         "batch": args.batch,
         "runs": runs,

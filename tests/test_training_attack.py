@@ -49,3 +49,10 @@ def test_init_ckpt_measures_the_given_weights(runs, tmp_path):
     assert run["clean"]["loss"] != pytest.approx(runs[0]["clean"]["loss"])
     with pytest.raises(SystemExit, match="--init-ckpt 'missing.ckpt': no such file"):
         training_attack.main(["--init-ckpt", "missing.ckpt"])
+
+
+def test_split_val_measures_other_records(runs):
+    """--split val scores records no row trained on: a run that ignored it would score train's again."""
+    (run,) = training_attack.main(["--steps", "0", "--batches", "1", "--batch", "8", "--split", "val"])["runs"]
+    assert run["split"] == "val" and runs[0]["split"] == "train"
+    assert run["clean"]["loss"] != pytest.approx(runs[0]["clean"]["loss"])
