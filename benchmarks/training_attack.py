@@ -42,11 +42,9 @@ def loss_terms(module, batch, seed: int) -> dict[str, float]:
         return {k: float(v) for k, v in module.predictor.loss(batch).items()}
 
 
-def measure(
-    overrides: list[str], datamodule, batches: int, steps: int, scale: float, split: str = "train"
-) -> dict:
-    """Clean and adversarial loss terms of the training attack with `steps` PGD steps at `scale` x its
-    step sizes, over the first `batches` batches of `datamodule`'s `split` (built from `overrides`)."""
+def build(overrides: list[str], datamodule, steps: int, scale: float = 1.0):
+    """The Rob-ours module of `overrides` with a `steps`-step training attack at `scale` x its step sizes,
+    from the same initial weights every time, in training mode."""
     cfg = config([*overrides, "experiment=rob_ours", f"regime.attack_steps={steps}"])
     cfg.attack.acc_step = float(cfg.attack.acc_step) * scale
     cfg.attack.curvature_step = float(cfg.attack.curvature_step) * scale
@@ -54,7 +52,15 @@ def measure(
     module = build_module(cfg, datamodule)
     if cfg.get("init_ckpt"):
         init_weights(module, cfg.init_ckpt, data_cfg=cfg.data)
-    module.train()
+    return cfg, module.train()
+
+
+def measure(
+    overrides: list[str], datamodule, batches: int, steps: int, scale: float, split: str = "train"
+) -> dict:
+    """Clean and adversarial loss terms of the training attack with `steps` PGD steps at `scale` x its
+    step sizes, over the first `batches` batches of `datamodule`'s `split` (built from `overrides`)."""
+    cfg, module = build(overrides, datamodule, steps, scale)
     dataset = datamodule.dataset(split)
     size = cfg.data.batch_size
     clean: dict[str, float] = {}
@@ -82,6 +88,56 @@ def measure(
     }
 
 
+def fit_one_batch(overrides: list[str], datamodule, steps: int, fit_steps: int, split: str = "train") -> dict:
+    """Can the model fit its examples at all? Fine-tunes on the first batch's training-attack examples,
+    held fixed, for `fit_steps` steps with the victim's optimiser and gradient clipping, and reports the
+    loss on those examples and on the clean batch every 10 steps (seeded draws), and the first step's
+    gradient norm per top-level block of the predictor (where the gradient of the perturbed history goes)."""
+    cfg, module = build(overrides, datamodule, steps)
+    dataset = datamodule.dataset(split)
+    batch = dataset.collate([dataset[j] for j in range(min(cfg.data.batch_size, len(dataset)))])
+    result = module.regime.step_attack((0, 0, 0))(module.predictor, batch)
+    adv = result.batch.replace(hist=result.batch.hist.detach(), heading=result.batch.heading.detach())
+    optimizer = module.configure_optimizers()
+    optimizer = optimizer["optimizer"] if isinstance(optimizer, dict) else optimizer
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    clip = cfg.trainer.get("gradient_clip_val")
+    by_value = cfg.trainer.get("gradient_clip_algorithm") == "value"
+    trace: dict[str, list] = {"step": [], "adversarial": [], "clean": []}
+    grad_norms: dict[str, float] = {}
+    for step in range(fit_steps + 1):
+        if step % 10 == 0 or step == fit_steps:
+            trace["step"].append(step)
+            trace["adversarial"].append(loss_terms(module, adv, seed=10_000)["loss"])
+            trace["clean"].append(loss_terms(module, batch, seed=10_000)["loss"])
+        if step == fit_steps:
+            break
+        torch.manual_seed(step)
+        optimizer.zero_grad()
+        module.predictor.loss(adv)["loss"].backward()
+        if step == 0:
+            for name, p in module.predictor.named_parameters():
+                if p.grad is not None:
+                    block = ".".join(
+                        name.split(".")[:2] if name.startswith("predictor.") else name.split(".")[:1]
+                    )
+                    grad_norms[block] = grad_norms.get(block, 0.0) + float(p.grad.norm()) ** 2
+        if clip:
+            if by_value:
+                torch.nn.utils.clip_grad_value_(params, float(clip))
+            else:
+                torch.nn.utils.clip_grad_norm_(params, float(clip))
+        optimizer.step()
+    return {
+        "steps": steps,
+        "fit_steps": fit_steps,
+        "attacked_scenes": int(result.attacked.sum()),
+        "scenes": batch.batch_size,
+        "trace": trace,
+        "first_step_grad_norm": {k: v**0.5 for k, v in sorted(grad_norms.items())},
+    }
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--victim", default=None, help="a conf/victim option (its release and train:fit)")
@@ -102,6 +158,13 @@ def main(argv: list[str] | None = None) -> dict:
         help="train: the records the rows trained on; val: the victim's validation split (train:tune for "
         "the grid's victims), records no row trained on",
     )
+    parser.add_argument(
+        "--fit-steps",
+        type=int,
+        default=0,
+        help="also fine-tune on the first batch's examples (first --steps value), held fixed, for this many "
+        "steps: can the model fit its adversarial examples at all?",
+    )
     parser.add_argument("--out", type=Path, default=None, help="also write the JSON here")
     args = parser.parse_args(argv)
     if args.victim is not None and not (CONF / "victim" / f"{args.victim}.yaml").is_file():
@@ -119,6 +182,11 @@ def main(argv: list[str] | None = None) -> dict:
         for k in args.steps
         for s in args.step_scale
     ]
+    fit = (
+        fit_one_batch(overrides, datamodule, args.steps[0], args.fit_steps, args.split)
+        if args.fit_steps
+        else None
+    )
     result = {
         "victim": args.victim or "default (LSTM, generator)",
         "init_ckpt": args.init_ckpt,
@@ -126,6 +194,7 @@ def main(argv: list[str] | None = None) -> dict:
         "batches": args.batches,
         "batch": args.batch,
         "runs": runs,
+        "fit": fit,
         "torch": torch.__version__,
         "machine": platform.machine(),
         "threads": torch.get_num_threads(),

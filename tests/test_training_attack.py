@@ -53,6 +53,20 @@ def test_init_ckpt_measures_the_given_weights(runs, tmp_path):
 
 def test_split_val_measures_other_records(runs):
     """--split val scores records no row trained on: a run that ignored it would score train's again."""
-    (run,) = training_attack.main(["--steps", "0", "--batches", "1", "--batch", "8", "--split", "val"])["runs"]
+    (run,) = training_attack.main(["--steps", "0", "--batches", "1", "--batch", "8", "--split", "val"])[
+        "runs"
+    ]
     assert run["split"] == "val" and runs[0]["split"] == "train"
     assert run["clean"]["loss"] != pytest.approx(runs[0]["clean"]["loss"])
+
+
+def test_fit_steps_fit_the_fixed_examples():
+    """--fit-steps fine-tunes on one batch of held-fixed examples: their loss must fall (a loop that
+    forgot the optimiser step would leave it where it was)."""
+    result = training_attack.main(["--steps", "3", "--batches", "1", "--batch", "8", "--fit-steps", "20"])
+    trace = result["fit"]["trace"]
+    assert trace["step"] == [0, 10, 20]
+    assert trace["adversarial"][-1] < 0.9 * trace["adversarial"][0]
+    assert result["fit"]["first_step_grad_norm"] and all(
+        v >= 0 for v in result["fit"]["first_step_grad_norm"].values()
+    )
