@@ -1,0 +1,4 @@
+- victim=trajectron_nuscenes_map
+- experiment=benign
+- seed=2
+- logger=none
