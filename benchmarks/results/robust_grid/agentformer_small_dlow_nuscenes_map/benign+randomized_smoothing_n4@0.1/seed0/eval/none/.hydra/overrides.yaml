@@ -1,0 +1,11 @@
+- ckpt_path=/work/run/benchmarks/results/robust_grid/agentformer_small_dlow_nuscenes_map/benign/seed0/weights.ckpt
+- data=nuscenes
+- data.test_split=val
+- data.test_stride=4
+- attacks=[none]
+- defence=randomized_smoothing_n4
+- defence.sigma=0.1
+- eval.records=true
+- eval.figures=0
+- eval.progress=false
+- logger=none
