@@ -1,0 +1,4 @@
+- victim=trajectron_nuscenes_map
+- experiment=rob_ours_tuned
+- seed=2
+- logger=none
