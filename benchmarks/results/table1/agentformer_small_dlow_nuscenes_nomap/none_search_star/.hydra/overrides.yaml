@@ -1,0 +1,7 @@
+- ckpt_path=pretrained/agentformer_small_dlow_nuscenes_nomap.ckpt
+- data=nuscenes
+- data.test_split=val
+- eval.records=true
+- eval.figures=0
+- logger=none
+- attacks=[none,search_star]
