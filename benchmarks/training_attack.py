@@ -42,6 +42,38 @@ def loss_terms(module, batch, seed: int) -> dict[str, float]:
         return {k: float(v) for k, v in module.predictor.loss(batch).items()}
 
 
+def attack_batch(module, batch, index: int):
+    """The training attack's result on `batch` as training step `index` runs it, and its adversarial batch
+    detached from the attack's graph (the examples a training step fits)."""
+    result = module.regime.step_attack((0, index, 0))(module.predictor, batch)
+    adv = result.batch
+    return result, adv.replace(hist=adv.hist.detach(), heading=adv.heading.detach())
+
+
+def records(dataset, start: int, size: int):
+    """The collated records start .. start + size - 1 of `dataset` (fewer at its end), unshuffled."""
+    return dataset.collate([dataset[j] for j in range(start, min(start + size, len(dataset)))])
+
+
+def grad_norm_blocks(predictor: torch.nn.Module) -> dict[str, float]:
+    """The gradient's L2 norm per top-level block of `predictor`. A ModuleDict / ModuleList (e.g.
+    Trajectron++'s per-node-type models) and a wrapped predictor (DLow's stage-1 `predictor`) are split
+    into their entries, which are the blocks."""
+    squares: dict[str, float] = {}
+    for p in predictor.parameters(recurse=False):
+        if p.grad is not None:
+            squares["(own)"] = squares.get("(own)", 0.0) + float(p.grad.norm()) ** 2
+    for name, child in predictor.named_children():
+        container = name == "predictor" or isinstance(child, (torch.nn.ModuleDict, torch.nn.ModuleList))
+        parts = child.named_children() if container else [("", child)]
+        for part, block in parts:
+            key = f"{name}.{part}" if part else name
+            for p in block.parameters():
+                if p.grad is not None:
+                    squares[key] = squares.get(key, 0.0) + float(p.grad.norm()) ** 2
+    return {k: v**0.5 for k, v in sorted(squares.items())}
+
+
 def build(overrides: list[str], datamodule, steps: int, scale: float = 1.0):
     """The Rob-ours module of `overrides` with a `steps`-step training attack at `scale` x its step sizes,
     from the same initial weights every time, in training mode."""
@@ -67,10 +99,8 @@ def measure(
     adversarial: dict[str, float] = {}
     attacked = scenes = 0
     for i in range(batches):
-        batch = dataset.collate([dataset[j] for j in range(i * size, min((i + 1) * size, len(dataset)))])
-        result = module.regime.step_attack((0, i, 0))(module.predictor, batch)
-        adv = result.batch
-        adv_batch = adv.replace(hist=adv.hist.detach(), heading=adv.heading.detach())
+        batch = records(dataset, i * size, size)
+        result, adv_batch = attack_batch(module, batch, i)
         for totals, b in ((clean, batch), (adversarial, adv_batch)):
             for name, value in loss_terms(module, b, seed=i).items():
                 totals[name] = totals.get(name, 0.0) + value / batches
@@ -95,9 +125,8 @@ def fit_one_batch(overrides: list[str], datamodule, steps: int, fit_steps: int, 
     gradient norm per top-level block of the predictor (where the gradient of the perturbed history goes)."""
     cfg, module = build(overrides, datamodule, steps)
     dataset = datamodule.dataset(split)
-    batch = dataset.collate([dataset[j] for j in range(min(cfg.data.batch_size, len(dataset)))])
-    result = module.regime.step_attack((0, 0, 0))(module.predictor, batch)
-    adv = result.batch.replace(hist=result.batch.hist.detach(), heading=result.batch.heading.detach())
+    batch = records(dataset, 0, cfg.data.batch_size)
+    result, adv = attack_batch(module, batch, 0)
     optimizer = module.configure_optimizers()
     optimizer = optimizer["optimizer"] if isinstance(optimizer, dict) else optimizer
     params = [p for group in optimizer.param_groups for p in group["params"]]
@@ -116,12 +145,7 @@ def fit_one_batch(overrides: list[str], datamodule, steps: int, fit_steps: int, 
         optimizer.zero_grad()
         module.predictor.loss(adv)["loss"].backward()
         if step == 0:
-            for name, p in module.predictor.named_parameters():
-                if p.grad is not None:
-                    block = ".".join(
-                        name.split(".")[:2] if name.startswith("predictor.") else name.split(".")[:1]
-                    )
-                    grad_norms[block] = grad_norms.get(block, 0.0) + float(p.grad.norm()) ** 2
+            grad_norms = grad_norm_blocks(module.predictor)
         if clip:
             if by_value:
                 torch.nn.utils.clip_grad_value_(params, float(clip))
@@ -134,7 +158,7 @@ def fit_one_batch(overrides: list[str], datamodule, steps: int, fit_steps: int, 
         "attacked_scenes": int(result.attacked.sum()),
         "scenes": batch.batch_size,
         "trace": trace,
-        "first_step_grad_norm": {k: v**0.5 for k, v in sorted(grad_norms.items())},
+        "first_step_grad_norm": grad_norms,
     }
 
 

@@ -1,6 +1,7 @@
 """benchmarks.training_attack: the training attack's effect on the training loss, measured honestly."""
 
 import pytest
+import torch
 
 from benchmarks import training_attack
 
@@ -70,3 +71,27 @@ def test_fit_steps_fit_the_fixed_examples():
     assert result["fit"]["first_step_grad_norm"] and all(
         v >= 0 for v in result["fit"]["first_step_grad_norm"].values()
     )
+
+
+def test_grad_norm_blocks_split_containers_and_cover_every_parameter():
+    """Per-block gradient norms: a ModuleDict's entries are separate blocks (Trajectron++'s per-node-type
+    models were one block before), and the blocks' squares add up to the whole gradient's."""
+    net = torch.nn.Module()
+    net.scale = torch.nn.Parameter(torch.tensor(2.0))
+    net.models = torch.nn.ModuleDict({"VEHICLE": torch.nn.Linear(3, 2), "PEDESTRIAN": torch.nn.Linear(3, 2)})
+    net.head = torch.nn.Linear(2, 1)
+    net.predictor = torch.nn.Sequential(torch.nn.Linear(3, 3), torch.nn.Linear(3, 3))
+    x = net.predictor(torch.randn(4, 3))
+    (net.scale * net.head(net.models["VEHICLE"](x) + 3 * net.models["PEDESTRIAN"](x))).sum().backward()
+    norms = training_attack.grad_norm_blocks(net)
+    assert set(norms) == {
+        "(own)",
+        "models.VEHICLE",
+        "models.PEDESTRIAN",
+        "head",
+        "predictor.0",
+        "predictor.1",
+    }
+    total = sum(float(p.grad.norm()) ** 2 for p in net.parameters()) ** 0.5
+    assert sum(v**2 for v in norms.values()) ** 0.5 == pytest.approx(total)
+    assert norms["models.PEDESTRIAN"] > norms["models.VEHICLE"]
