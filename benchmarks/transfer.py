@@ -282,28 +282,32 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+TEXT = {"ha": "center", "va": "center", "color": "w", "fontsize": 7}
+
+
+def cell_label(rate: float, ci: dict | None, increase_percent: float, weak: bool) -> str:
+    """A heatmap cell: the transfer rate and its CI (n/m for a weak source), the increase below."""
+    if weak:
+        return f"n/m\n({increase_percent:+.0f} %)"
+    interval = f"\n[{ci['lo']:.2f}, {ci['hi']:.2f}]" if ci else ""
+    return f"{rate:.2f}{interval}\n({increase_percent:+.0f} %)"
+
+
 def heatmaps(result: dict, out: Path) -> list[Path]:
     names, sources = list(result["models"]), list(result["cells"])
     paths = []
     for key, rates in result["transfer_rate"].items():
         values = torch.tensor([[rates[s][t] for t in names] for s in sources])
-        fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(names), 1.2 + 1.1 * len(names)))
+        fig, ax = plt.subplots(figsize=(2.4 + 1.5 * len(names), 1.8 + 1.2 * len(names)))
         image = ax.imshow(
             values.numpy(), cmap="viridis", vmin=0.0, vmax=max(1.0, float(values.nan_to_num().max()))
         )
         weak = set(result.get("weak_sources", {}).get(key, []))
         for i, s in enumerate(sources):
+            cis = result.get("transfer_rate_ci", {}).get(key, {}).get(s, {})
             for j, t in enumerate(names):
                 inc = 100 * result["increase"][key][s][t]
-                ax.text(
-                    j,
-                    i,
-                    f"{'n/m' if s in weak else f'{rates[s][t]:.2f}'}\n({inc:+.0f} %)",
-                    ha="center",
-                    va="center",
-                    color="w",
-                    fontsize=8,
-                )
+                ax.text(j, i, cell_label(rates[s][t], cis.get(t) if s != t else None, inc, s in weak), **TEXT)
         ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
         ax.set_yticks(range(len(sources)), [f"{s} †" if s in weak else s for s in sources], fontsize=8)
         ax.set_xlabel("target")

@@ -6,7 +6,15 @@ import json
 import pytest
 import torch
 
-from benchmarks.transfer import CachedTransfer, heatmaps, markdown, summarise, transfer, weak_sources
+from benchmarks.transfer import (
+    CachedTransfer,
+    cell_label,
+    heatmaps,
+    markdown,
+    summarise,
+    transfer,
+    weak_sources,
+)
 from eval import evaluate
 from tests.helpers import compose_config
 from train import train
@@ -199,3 +207,11 @@ def test_a_source_with_a_negligible_white_box_increase_is_marked_not_rated(tmp_p
     # with a CI the lower end decides: a point estimate of +30 % whose CI reaches +1 % is weak too
     inc = out["increase"]["minADE_5"]
     assert weak_sources(inc, {"a": {"a": {"lo": 0.01}}, "b": {"b": {"lo": 0.06}}}) == ["a"]
+
+
+def test_heatmap_cells_show_the_rate_its_interval_and_the_increase():
+    """Each heatmap cell carries the rate's scene-bootstrap CI (the issue asks for one on every rate); a
+    weak source's rate is not printed at all."""
+    assert cell_label(0.97, {"lo": 0.9, "hi": 1.04}, 29.4, weak=False) == "0.97\n[0.90, 1.04]\n(+29 %)"
+    assert cell_label(1.0, None, 30.0, weak=False) == "1.00\n(+30 %)"
+    assert cell_label(3.1, {"lo": -5.0, "hi": 9.0}, 2.0, weak=True) == "n/m\n(+2 %)"
