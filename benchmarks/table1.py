@@ -7,6 +7,7 @@ JSON, the paper's numbers beside.
     python eval.py ckpt_path=$R $E 'attacks=[none,search,search_star]' hydra.run.dir=<out>/a
     python eval.py ckpt_path=$R $E 'attacks=[opt_init,opt_end]' hydra.run.dir=<out>/b
     python -m benchmarks.table1 --victim agentformer_small_dlow_nuscenes_map <out>/a <out>/b
+    python -m benchmarks.table1 --combine benchmarks/results/table1/*/table1.json   # all victims, one table
 
 Every run dir holds `robustness.json` (the metrics per attack) and `records.json` (per attacked scene
 row: its scene and the sums of the per-agent metrics over its scored agents, `eval.records=true`). The
@@ -203,15 +204,76 @@ def markdown(out: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def combined_markdown(tables: Sequence[dict]) -> str:
+    """Table 1 of several victims (their `table1.json`) in one table, the paper's numbers beside, and per
+    victim the paper's two claims checked: Opt-init's minADE_5 increase above search*'s, AdvDO's VR <= 1 %."""
+    lines = [
+        "# Table 1: every victim",
+        "",
+        "Per victim its `benchmarks/results/table1/<victim>/table1.md` (every column, the runs, the "
+        "planning-aware and Motion / Interaction tables). Attacked scenes only; [95 % CI by a bootstrap over "
+        "scenes]; the change is paired with the benign prediction of the same scenes. Paper: ADE / FDE / "
+        "MR / ORR / VR of its Table 1 (its search+ is our search, its search our search_star). Rebuild: "
+        "`python -m benchmarks.table1 --combine <table1.json ...>`.",
+        "",
+        "| victim | attack | minADE_5 | minFDE_5 | MR_5 | ORR_5 | minADE_5 change | VR | paper |",
+        "|---|---|---|---:|---:|---:|---|---:|---|",
+    ]
+    checks = []
+    for out in tables:
+        paper = out["paper"]
+        for attack in [a for a in ATTACKS if a in out["rows"]]:
+            row, p = out["rows"][attack], paper.get(attack)
+            ref = f"{p[0]:.2f} / {p[1]:.2f} / {_pct(p[2])} / {_pct(p[3])} / {_pct(p[4])}" if p else "-"
+            change = row["minADE_5_change"]
+            lines.append(
+                f"| {out['victim']} | {attack} | {_cell('minADE_5', row['minADE_5'])} | "
+                f"{_num(row['minFDE_5']['value'])} | {_pct(row['MR_5']['value'])} | "
+                f"{_pct(row['ORR_5']['value'])} | {_pct(change['value'])} [{_pct(change['lo'])}, "
+                f"{_pct(change['hi'])}] | {_pct(row['VR'])} | {ref} |"
+            )
+        rows = out["rows"]
+        if "opt_init" in rows and "search_star" in rows:
+            opt, star = rows["opt_init"]["minADE_5_change"], rows["search_star"]["minADE_5_change"]
+            order = "holds" if opt["value"] > star["value"] else "**fails**"
+            overlap = " (intervals overlap)" if opt["lo"] <= star["hi"] and star["lo"] <= opt["hi"] else ""
+            vr = max(rows[a]["VR"] or 0.0 for a in ("opt_init", "opt_end") if a in rows)
+            checks.append(
+                f"- {out['victim']}: Opt-init {_pct(opt['value'])} against search* {_pct(star['value'])}: "
+                f"the paper's order {order}{overlap}; AdvDO's highest VR {_pct(vr)} "
+                f"({'<=' if vr <= 0.01 else '**>**'} 1 %)."
+            )
+    lines += ["", "The paper's claims, per victim:", "", *checks]
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--victim", required=True, help="name of the evaluated predictor (its release)")
-    parser.add_argument("dirs", nargs="+", type=Path, help="eval.py run dirs (eval.records=true)")
+    parser.add_argument("--victim", help="name of the evaluated predictor (its release)")
+    parser.add_argument("dirs", nargs="*", type=Path, help="eval.py run dirs (eval.records=true)")
     parser.add_argument("--out", type=Path, default=None, help=f"default {DEFAULT_OUT}/<victim>")
     parser.add_argument("--replicates", type=int, default=bootstrap.DEFAULT_REPLICATES)
+    parser.add_argument(
+        "--combine", nargs="+", type=Path, help=f"victims' table1.json: one table (default out {DEFAULT_OUT})"
+    )
     args = parser.parse_args(argv)
+    if args.combine:
+        if args.victim or args.dirs:
+            parser.error("--combine takes table1.json files only (no --victim, no run dirs)")
+        for path in args.combine:
+            if not path.is_file():
+                parser.error(f"--combine: {path}: no such file (write it with --victim <victim> <run dirs>)")
+        text = combined_markdown([json.loads(path.read_text()) for path in args.combine])
+        folder = args.out or DEFAULT_OUT
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "all_victims.md").write_text(text)
+        print(text)
+        print(f"wrote {folder / 'all_victims.md'}")
+        return
+    if not args.victim or not args.dirs:
+        parser.error("--victim and at least one run dir are required (or --combine <table1.json ...>)")
     out = table(args.victim, args.dirs, args.replicates)
     folder = args.out or DEFAULT_OUT / args.victim
     folder.mkdir(parents=True, exist_ok=True)

@@ -58,3 +58,24 @@ def test_table1_refuses_runs_without_records_or_with_an_attack_twice(tmp_path):
 )
 def test_table1_finds_the_papers_row_of_each_victim(victim, key):
     assert table1.paper_key(victim) == key
+
+
+def test_combined_table_checks_the_papers_order_and_vr_per_victim(tmp_path):
+    """--combine: one table over the victims' table1.json, and per victim whether Opt-init's increase is
+    above search*'s and AdvDO's VR within 1 %: the victim where either fails is the one flagged."""
+    tables = []
+    for victim, star_error, vr in (("agentformer_small_dlow_nuscenes_map", 2.4, 0.0), ("v_nomap", 3.6, 0.02)):
+        _run(tmp_path / victim / "a", "none", [2.0] * 4, [2.0] * 4)
+        _run(tmp_path / victim / "b", "search_star", [star_error] * 4, [2.0] * 4)
+        _run(tmp_path / victim / "c", "opt_init", [3.0] * 4, [2.0] * 4, vr=vr)
+        out = table1.table(victim, [tmp_path / victim / d for d in "abc"], replicates=50)
+        path = tmp_path / victim / "table1.json"
+        path.write_text(json.dumps(out))
+        tables.append(path)
+    table1.main(["--combine", *map(str, tables), "--out", str(tmp_path / "all")])
+    text = (tmp_path / "all" / "all_victims.md").read_text()
+    ok, bad = (line for line in text.splitlines() if line.startswith("- "))
+    assert "order holds" in ok and "(<= 1 %)" in ok and "3.39 / 5.75" in text  # the paper's AF-map Opt-init
+    assert "order **fails**" in bad and "VR 2.0 % (**>** 1 %)" in bad
+    with pytest.raises(SystemExit):
+        table1.main(["--combine", str(tmp_path / "missing.json")])
