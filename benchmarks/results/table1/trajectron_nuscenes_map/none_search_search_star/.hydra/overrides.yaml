@@ -1,0 +1,7 @@
+- ckpt_path=pretrained/trajectron_nuscenes_map.ckpt
+- data=nuscenes
+- data.test_split=val
+- eval.records=true
+- eval.figures=0
+- logger=none
+- attacks=[none,search,search_star]

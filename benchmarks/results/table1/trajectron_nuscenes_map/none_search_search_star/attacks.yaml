@@ -1,0 +1,39 @@
+none:
+  _target_: advdo.scenes.NoAttack
+  agent: closest
+  min_speed: 1.0
+  bounds: {}
+  seed: 0
+search:
+  _target_: advdo.search.Search
+  bounds: stats
+  stats: .cache/bounds-nuscenes-3b518abb035b.json
+  steps: 30
+  step_size: 0.05
+  max_offset: 1.0
+  shrink: 0.01
+  target: all
+  kind: ade
+  agent: closest
+  min_speed: 1.0
+  physical: {}
+  num_samples: 5
+  iterate: best
+  fixed_current: false
+  seed: 0
+search_star:
+  _target_: advdo.search.Search
+  bounds: physical
+  steps: 30
+  step_size: 0.05
+  max_offset: 1.0
+  shrink: 0.01
+  target: all
+  kind: ade
+  agent: closest
+  min_speed: 1.0
+  num_samples: 5
+  physical: {}
+  iterate: best
+  fixed_current: false
+  seed: 0
