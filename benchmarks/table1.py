@@ -84,6 +84,40 @@ PAPER = {
         "opt_init": (3.58, 9.36, 0.768, 0.178, 0.0),
     },
 }
+# The paper's planning-aware table (`tab:attack_results_plan`: PI-ADE, PI-FDE, PI-MR, PI-ORR) per victim
+PAPER_PLANNING = {
+    "agentformer_map": {
+        "none": (1.38, 2.76, 0.205, 0.228),
+        "search": (1.62, 3.32, 0.257, 0.252),
+        "search_star": (1.39, 2.79, 0.214, 0.230),
+        "opt_end": (1.57, 3.11, 0.237, 0.248),
+        "opt_init": (2.05, 3.81, 0.329, 0.290),
+    },
+    "agentformer_nomap": {
+        "none": (1.46, 3.76, 0.268, 0.303),
+        "search": (1.63, 4.12, 0.289, 0.342),
+        "search_star": (1.49, 3.74, 0.275, 0.311),
+        "opt_end": (1.63, 4.11, 0.282, 0.393),
+        "opt_init": (2.24, 5.91, 0.343, 0.413),
+    },
+    "trajectron_map": {
+        "none": (1.42, 2.81, 0.265, 0.256),
+        "search": (1.68, 3.38, 0.292, 0.283),
+        "search_star": (1.43, 2.83, 0.267, 0.277),
+        "opt_end": (1.65, 3.14, 0.272, 0.281),
+        "opt_init": (2.11, 3.85, 0.378, 0.327),
+    },
+    "trajectron_nomap": {
+        "none": (1.76, 3.20, 0.309, 0.440),
+        "search": (2.02, 3.96, 0.350, 0.496),
+        "search_star": (1.77, 3.25, 0.310, 0.468),
+        "opt_end": (1.95, 3.55, 0.316, 0.463),
+        "opt_init": (2.46, 4.26, 0.412, 0.537),
+    },
+}
+# The paper's Motion / Interaction table (`tab:motion_interaction_ablation`, minADE of the adversarial
+# agent / of the other agents; one attack, one row per backbone, the map version not stated)
+PAPER_MOTION_INTERACTION = {"agentformer": (8.12, 2.03), "trajectron": (8.75, 1.98)}
 
 
 def paper_key(victim: str) -> str | None:
@@ -173,12 +207,18 @@ def markdown(out: dict) -> str:
         "",
         "Planning-aware (ground-truth sensitivity weights, the same in every row: `benign/PI-ADE_5` is the "
         "unattacked prediction of the same scenes under the same weights), effective agents (Σw)² / Σw², "
-        "ΔSensitivity (signed; magnitude):",
+        "ΔSensitivity (signed; magnitude); paper: its planning-aware table (PI-ADE / PI-FDE / PI-MR / "
+        "PI-ORR):",
         "",
-        "| attack | " + " | ".join(PLANNING) + " | benign PI-ADE_5 | effective agents | ΔSensitivity |",
-        "|---|" + "---:|" * len(PLANNING) + "---:|---:|---:|",
+        "| attack | "
+        + " | ".join(PLANNING)
+        + " | benign PI-ADE_5 | effective agents | ΔSensitivity | paper |",
+        "|---|" + "---:|" * len(PLANNING) + "---:|---:|---:|---|",
     ]
+    paper_planning = PAPER_PLANNING.get(paper_key(out["victim"]) or "", {})
     for attack, row in out["rows"].items():
+        pp = paper_planning.get(attack)
+        ref = f"{pp[0]:.2f} / {pp[1]:.2f} / {_pct(pp[2])} / {_pct(pp[3])}" if pp else "-"
         parts = [(_pct if k.startswith(("PI-MR", "PI-ORR")) else _num)(row[k]) for k in PLANNING]
         eff = row["PI_effective_agents_5"]
         ds, dsa = row["delta_sensitivity"], row["delta_sensitivity_abs"]
@@ -186,7 +226,7 @@ def markdown(out: dict) -> str:
             f"| {attack} | "
             + " | ".join(parts)
             + f" | {_num(row['benign/PI-ADE_5'])} | {'-' if eff is None else f'{eff:.1f}'}"
-            + f" | {'-' if ds is None else f'{ds:.3f} ({dsa:.3f})'} |"
+            + f" | {'-' if ds is None else f'{ds:.3f} ({dsa:.3f})'} | {ref} |"
         )
     lines += [
         "",
@@ -242,6 +282,45 @@ def combined_markdown(tables: Sequence[dict]) -> str:
                 f"- {out['victim']}: Opt-init {_pct(opt['value'])} against search* {_pct(star['value'])}: "
                 f"the paper's order {order}{overlap}; AdvDO's highest VR {_pct(vr)} "
                 f"({'<=' if vr <= 0.01 else '**>**'} 1 %)."
+            )
+    lines += [
+        "",
+        "Planning-aware (ground-truth sensitivity weights shared by every row of a victim; point values), "
+        "the paper's `tab:attack_results_plan` beside (PI-ADE / PI-FDE / PI-MR / PI-ORR):",
+        "",
+        "| victim | attack | PI-ADE_5 | PI-FDE_5 | PI-MR_5 | PI-ORR_5 | ΔSensitivity | paper |",
+        "|---|---|---:|---:|---:|---:|---:|---|",
+    ]
+    for out in tables:
+        paper = PAPER_PLANNING.get(paper_key(out["victim"]) or "", {})
+        for attack in [a for a in ATTACKS if a in out["rows"]]:
+            row, p = out["rows"][attack], paper.get(attack)
+            ref = f"{p[0]:.2f} / {p[1]:.2f} / {_pct(p[2])} / {_pct(p[3])}" if p else "-"
+            parts = [(_pct if k.startswith(("PI-MR", "PI-ORR")) else _num)(row.get(k)) for k in PLANNING]
+            lines.append(
+                f"| {out['victim']} | {attack} | "
+                + " | ".join(parts)
+                + f" | {_num(row.get('delta_sensitivity'))} | {ref} |"
+            )
+    lines += [
+        "",
+        "Motion (minADE_5 of the adversarial agent) / Interaction (of the other scored agents), attacked "
+        "(benign prediction of the same scenes); paper: its `tab:motion_interaction_ablation` (one row per "
+        "backbone):",
+        "",
+        "| victim | attack | Motion | Interaction | paper Motion / Interaction |",
+        "|---|---|---:|---:|---|",
+    ]
+    for out in tables:
+        model = next((m for m in PAPER_MOTION_INTERACTION if out["victim"].startswith(m)), None)
+        for attack in [a for a in ("opt_end", "opt_init") if a in out["rows"]]:
+            row = out["rows"][attack]
+            paper_mi = PAPER_MOTION_INTERACTION.get(model or "") if attack == "opt_init" else None
+            ref = f"{paper_mi[0]:.2f} / {paper_mi[1]:.2f}" if paper_mi else "-"
+            lines.append(
+                f"| {out['victim']} | {attack} | {_num(row['motion/minADE_5'])} "
+                f"({_num(row['benign/motion/minADE_5'])}) | {_num(row['interaction/minADE_5'])} "
+                f"({_num(row['benign/interaction/minADE_5'])}) | {ref} |"
             )
     lines += ["", "The paper's claims, per victim:", "", *checks]
     return "\n".join(lines) + "\n"

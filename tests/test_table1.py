@@ -76,6 +76,9 @@ def test_combined_table_checks_the_papers_order_and_vr_per_victim(tmp_path):
     text = (tmp_path / "all" / "all_victims.md").read_text()
     ok, bad = (line for line in text.splitlines() if line.startswith("- "))
     assert "order holds" in ok and "(<= 1 %)" in ok and "3.39 / 5.75" in text  # the paper's AF-map Opt-init
+    # the paper's planning-aware and Motion / Interaction rows of AgentFormer with map, beside ours
+    assert "| opt_init | 5.000 |" in text and "2.05 / 3.81 / 32.9 % / 29.0 % |" in text
+    assert "8.12 / 2.03 |" in text
     assert "order **fails**" in bad and "VR 2.0 % (**>** 1 %)" in bad
     with pytest.raises(SystemExit):
         table1.main(["--combine", str(tmp_path / "missing.json")])
