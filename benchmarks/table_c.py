@@ -8,15 +8,19 @@ e.g. after `python train.py -m experiment=benign,rob_search,rob_ours [model=... 
 of the multirun (with .hydra/config.yaml and checkpoints/) is one model: its best checkpoint (the
 ModelCheckpoint's best_model_path, else last.ckpt) is evaluated on its own data config's test split
 under each attack with `trainers.robustness.evaluate_attacks` (the paper's settings, 30 steps, unless
---steps). Jobs are grouped by their resolved model + data configs (a short hash, `group_key`); the
-Benign row of a group is the label whose regime is benign. Jobs with the same label in a group are seeds
-of one row: each cell is the mean ± the 95 % confidence half-width (Student t) over them, with the
-difference to the Benign row's mean under the same attack in brackets (the paper's layout) and a * where
-Welch's two-sided t-test gives p < 0.05. Columns minADE_K / minFDE_K / MR_K / ORR_K over the attacked
-scenes.
+--steps), with per-scene records. Jobs are grouped by their resolved model + data configs (a short hash,
+`group_key`); the Benign row of a group is the label whose regime is benign. Jobs with the same label in
+a group are seeds of one row: each cell is the mean over them with its 95 % CI by a bootstrap over
+**scenes** (`trainers.bootstrap`: every seed's records resampled with the same scene draws, so frames of
+one scene are never treated as independent), and in brackets the difference to the Benign row's mean
+under the same attack, paired over the same scenes, with a * where its CI excludes 0. Columns minADE_K /
+minFDE_K / MR_K / ORR_K over the attacked scenes. A metric without records (a multi-frame attack) gets
+the mean over seeds only.
 The adaptive evaluation (`--attacks ... adaptive`, ~40 paper-setting attacks per batch) runs on the
-first --subset-batches test batches only (36: about 510 attacked nuScenes val scenes), the others on the
-whole split (or --max-batches). Writes table_c.md and table_c.json into --out (default: the multirun dir).
+first --subset-batches test batches only (36: about 510 attacked nuScenes val scenes, a clustered sample
+of about 45 of val's 185 scenes: its interval covers those scenes, not val), the others on the whole split
+(or --max-batches). Writes table_c.md and table_c.json into --out (default: the multirun dir). For
+Table C of a released predictor use `benchmarks.robust_grid` (a strided subset of every scene).
 """
 
 from __future__ import annotations
@@ -29,10 +33,10 @@ from pathlib import Path
 
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
-from scipy import stats as scipy_stats
 
 from data.datamodule import datamodule_from_config
 from models.checkpoint import exit_on_checkpoint_error, load_checkpoint
+from trainers import bootstrap
 from trainers.module import load_predictor
 from trainers.regimes import build_attacks, with_steps
 from trainers.robustness import evaluate_attacks
@@ -86,15 +90,17 @@ def evaluate_job(
     subset_attacks: tuple[str, ...] = (),
     subset_batches: int | None = None,
 ) -> dict:
-    """The job's best checkpoint under `attacks` (first `max_batches` test batches); the attacks named in
-    `subset_attacks` (the costly adaptive evaluation) on the first `subset_batches` batches only."""
+    """The job's best checkpoint under `attacks` (first `max_batches` test batches), with per-scene records;
+    the attacks named in `subset_attacks` (the costly adaptive evaluation) on the first `subset_batches`
+    batches only."""
     cfg = job_config(job)
     ckpt = best_checkpoint(job)
     predictor, _ = load_predictor(ckpt, key=f"multirun job {job.name}")
     datamodule = datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=cfg.get("seed") or 0)
     built = build_attacks(attacks, datamodule, cfg.data, cfg.paths.cache_dir, key="--attacks")
     built = {n: with_steps(a, steps, "--steps") if hasattr(a, "steps") else a for n, a in built.items()}
-    results = {}
+    results: dict = {}
+    records: dict[str, dict[str, list]] = {}
     for names, batches in (
         ([n for n in built if n not in subset_attacks], max_batches),
         ([n for n in built if n in subset_attacks], subset_batches),
@@ -109,6 +115,7 @@ def evaluate_job(
                     max_batches=batches,
                     progress=False,
                     seed=cfg.get("seed") or 0,
+                    records=records,
                 )
             )
     results = {name: results[name] for name in built}
@@ -123,6 +130,7 @@ def evaluate_job(
         "num_samples": cfg.data.num_samples,
         "checkpoint": str(ckpt),
         "results": results,
+        "records": records,
     }
 
 
@@ -137,23 +145,52 @@ def group_key(cfg: DictConfig) -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:8]
 
 
-def stats(values: list[float]) -> dict[str, float]:
-    """Mean, 95 % confidence half-width (Student t, n - 1 degrees of freedom; 0 for one value), n."""
+def seed_spread(values: list[float]) -> dict[str, float]:
+    """Mean, standard deviation over seeds (0 for one), n."""
     n = len(values)
-    mean = float(np.mean(values))
-    half = float(scipy_stats.t.ppf(0.975, n - 1) * np.std(values, ddof=1) / np.sqrt(n)) if n > 1 else 0.0
-    return {"mean": mean, "ci95": half, "n": n}
+    return {
+        "mean": float(np.mean(values)),
+        "seed_sd": float(np.std(values, ddof=1)) if n > 1 else 0.0,
+        "n": n,
+    }
 
 
-def welch_p(a: list[float], b: list[float]) -> float | None:
-    """Two-sided Welch t-test p-value of mean(a) != mean(b); None below 2 values each or without spread."""
-    if len(a) < 2 or len(b) < 2 or (np.ptp(a) == 0 and np.ptp(b) == 0):
-        return None
-    return float(scipy_stats.ttest_ind(a, b, equal_var=False).pvalue)
+def _seed_mean(*means: np.ndarray) -> np.ndarray:
+    return np.mean(np.stack(means), axis=0)
 
 
-def aggregate(jobs: list[dict]) -> dict:
-    """{group: {label: {attack: {metric: stats + diff / p vs Benign}}}} over the seeds of each row."""
+def scene_intervals(
+    members: list[dict], reference: list[dict] | None, attack: str, key: str, replicates: int
+) -> dict:
+    """The seeds' mean of `key` under `attack` with its scene-bootstrap CI (lo, hi, scenes) and, against
+    `reference`'s seeds, the paired difference (diff, diff_lo, diff_hi). Where a job has no records of it
+    or the seeds scored different scenes: {}; where only Benign scored other scenes: no paired interval."""
+    parts = [m.get("records", {}).get(attack) for m in members]
+    if not all(p and key in p for p in parts):
+        return {}
+    try:
+        ci = bootstrap.bootstrap(parts, _seed_mean, key, replicates=replicates)
+    except ValueError as error:  # the seeds scored different scenes
+        log.warning("%s / %s: %s", attack, key, error)
+        return {}
+    out = {"mean": ci["value"], "lo": ci["lo"], "hi": ci["hi"], "scenes": ci["scenes"]}
+    ref = [m.get("records", {}).get(attack) for m in reference or []]
+    if ref and all(r and key in r for r in ref):
+        n = len(parts)
+        try:
+            diff = bootstrap.bootstrap(
+                [*parts, *ref], lambda *m: _seed_mean(*m[:n]) - _seed_mean(*m[n:]), key, replicates=replicates
+            )
+        except ValueError as error:  # Benign scored other scenes: no paired interval
+            log.warning("%s / %s against Benign: %s", attack, key, error)
+            return out
+        out |= {"diff": diff["value"], "diff_lo": diff["lo"], "diff_hi": diff["hi"]}
+    return out
+
+
+def aggregate(jobs: list[dict], replicates: int = bootstrap.DEFAULT_REPLICATES) -> dict:
+    """{group: {label: {attack: {metric: mean, CI, seed SD, diff vs Benign with CI}}}} over each row's
+    seeds, intervals by a bootstrap over scenes."""
     groups: dict[str, dict[str, list[dict]]] = {}
     for job in jobs:
         group = job.get("group") or f"{job['model']}/{job['data']}"
@@ -163,6 +200,7 @@ def aggregate(jobs: list[dict]) -> dict:
         benign = next((label for label, js in rows.items() if js[0]["regime"] == "benign"), None)
         out[group] = {}
         for label, members in rows.items():
+            reference = rows[benign] if benign is not None and label != benign else None
             cells: dict = {}
             for attack in members[0]["results"]:
                 cells[attack] = {}
@@ -170,13 +208,13 @@ def aggregate(jobs: list[dict]) -> dict:
                     values = [
                         m["results"][attack][key] for m in members if key in m["results"].get(attack, {})
                     ]
-                    entry = {**stats(values), "values": values}
-                    if benign is not None and label != benign:
-                        ref = [m["results"].get(attack, {}).get(key) for m in rows[benign]]
+                    entry = {**seed_spread(values), "values": values}
+                    if reference is not None:
+                        ref = [m["results"].get(attack, {}).get(key) for m in reference]
                         ref = [v for v in ref if v is not None]
                         if ref:
                             entry["diff"] = entry["mean"] - float(np.mean(ref))
-                            entry["p_value"] = welch_p(values, ref)
+                    entry |= scene_intervals(members, reference, attack, key, replicates)
                     cells[attack][key] = entry
             out[group][label] = {"cells": cells, "seeds": sorted(m.get("seed", 0) for m in members)}
         out[group]["_benign"] = benign
@@ -184,25 +222,33 @@ def aggregate(jobs: list[dict]) -> dict:
 
 
 def cell(metric: str, entry: dict | None) -> str:
-    """'mean[ ± ci95] (diff vs Benign[, * if p < 0.05])' in metres or percent."""
+    """'mean [lo, hi] (diff [lo, hi]*)' in metres or percent; * where the paired CI of the difference to
+    Benign excludes 0. Without records: the mean over seeds and the difference of the means only."""
     if entry is None:
         return "-"
     scale, unit = (100.0, " %") if metric in PERCENT else (1.0, "")
     digits = 1 if unit else 2
-    text = f"{scale * entry['mean']:.{digits}f}"
-    if entry["n"] > 1:
-        text += f" ± {scale * entry['ci95']:.{digits}f}"
-    text += unit
+
+    def num(x: float, sign: str = "") -> str:
+        return f"{scale * x:{sign}.{digits}f}"
+
+    text = num(entry["mean"]) + unit
+    if "lo" in entry:
+        text += f" [{num(entry['lo'])}, {num(entry['hi'])}]"
     if "diff" in entry:
-        star = "*" if entry.get("p_value") is not None and entry["p_value"] < 0.05 else ""
-        text += f" ({scale * entry['diff']:+.{digits}f}{unit}{star})"
+        text += f" ({num(entry['diff'], '+')}{unit}"
+        if "diff_lo" in entry:
+            star = "*" if entry["diff_lo"] > 0 or entry["diff_hi"] < 0 else ""
+            text += f" [{num(entry['diff_lo'], '+')}, {num(entry['diff_hi'], '+')}]{star}"
+        text += ")"
     return text
 
 
-def table(jobs: list[dict]) -> str:
+def table(jobs: list[dict], replicates: int = bootstrap.DEFAULT_REPLICATES) -> str:
     """Markdown: one block per model + data config group, rows label x attack over the label's seeds
-    (mean ± 95 % CI), brackets: difference to the Benign row's mean, * where Welch's p < 0.05."""
-    summary = aggregate(jobs)
+    (mean [95 % scene-bootstrap CI]), brackets: difference to the Benign row, paired over scenes, * where
+    its CI excludes 0."""
+    summary = aggregate(jobs, replicates)
     first = {}
     for job in jobs:
         first.setdefault(job.get("group") or f"{job['model']}/{job['data']}", job)
@@ -262,11 +308,15 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     text = (
         f"# Table C: adversarial training (test split, attacks {', '.join(args.attacks)}, "
-        f"{args.steps or 'their own'} steps; attacked scenes; brackets: difference to the Benign model)\n\n"
-        + table(jobs)
+        f"{args.steps or 'their own'} steps; attacked scenes; mean over seeds [95 % CI, bootstrap over "
+        "scenes]; brackets: difference to the Benign model, paired over scenes, * where its CI excludes 0)"
+        "\n\n" + table(jobs)
     )
     (out / "table_c.md").write_text(text)
-    summary = {"jobs": jobs, "aggregate": aggregate(jobs)}
+    summary = {
+        "jobs": [{k: v for k, v in job.items() if k != "records"} for job in jobs],
+        "aggregate": aggregate(jobs),
+    }
     (out / "table_c.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
     print(text)
     print(f"written: {out / 'table_c.md'}, {out / 'table_c.json'}")

@@ -375,7 +375,22 @@ def test_search_bounds_come_from_train_split_without_touching_rng(tmp_path):
     assert stats_path(cfg.data, cfg.paths.cache_dir).is_file()
 
 
-def table_c_job(label, regime, ade, mr, seed=0, group="g"):
+def table_c_job(label, regime, ade, mr, seed=0, group="g", scenes=("a", "a", "b", "c"), spread=None):
+    """A job as table_c.evaluate_job returns it: metrics and per-scene records (one agent per record;
+    record i's minADE_5 is ade + spread[i], so the records average to ade when the spread sums to 0)."""
+    spread = spread or [0.0] * len(scenes)
+
+    def records(shift):
+        ades = [ade + shift + d for d in spread]
+        return {
+            "scene": list(scenes),
+            "agents": [1.0] * len(scenes),
+            "minADE_5": ades,
+            "minFDE_5": [2 * a for a in ades],
+            "MR_5": [mr] * len(scenes),
+            "ORR_5": [0.1] * len(scenes),
+        }
+
     metrics = {"minADE_5": ade, "minFDE_5": 2 * ade, "MR_5": mr, "ORR_5": 0.1}
     return {
         "label": label,
@@ -386,6 +401,7 @@ def table_c_job(label, regime, ade, mr, seed=0, group="g"):
         "seed": seed,
         "num_samples": 5,
         "results": {"none": metrics, "advdo_opt_init": {**metrics, "minADE_5": ade + 1}},
+        "records": {"none": records(0.0), "advdo_opt_init": records(1.0)},
     }
 
 
@@ -393,33 +409,55 @@ def test_table_c_brackets_are_differences_to_the_benign_model():
     from benchmarks.table_c import table
 
     text = table(
-        [table_c_job("Rob-ours", "adversarial", 2.38, 0.351), table_c_job("Benign", "benign", 1.83, 0.282)]
+        [table_c_job("Rob-ours", "adversarial", 2.38, 0.351), table_c_job("Benign", "benign", 1.83, 0.282)],
+        replicates=200,
     )
     lines = text.splitlines()
-    assert lines[4] == "| Benign | 1 | none | 1.83 | 3.66 | 28.2 % | 10.0 % |"  # the reference comes first
-    assert (
-        "| Rob-ours | 1 | none | 2.38 (+0.55) | 4.76 (+1.10) | 35.1 % (+6.9 %) | 10.0 % (+0.0 %) |" in lines
-    )
-    assert (
-        "| Rob-ours | 1 | advdo_opt_init | 3.38 (+0.55) | 4.76 (+1.10) | 35.1 % (+6.9 %) | 10.0 % (+0.0 %) |"
-        in lines
-    )
+    # the reference comes first; every record moved by the same amount: point intervals, significant
+    benign_row = "| Benign | 1 | none | 1.83 [1.83, 1.83] | 3.66 [3.66, 3.66] | 28.2 % [28.2, 28.2] |"
+    assert lines[4] == benign_row + " 10.0 % [10.0, 10.0] |"
+    assert "| Rob-ours | 1 | none | 2.38 [2.38, 2.38] (+0.55 [+0.55, +0.55]*) |" in text
+    assert "| Rob-ours | 1 | advdo_opt_init | 3.38 [3.38, 3.38] (+0.55 [+0.55, +0.55]*) |" in text
+    assert "35.1 % [35.1, 35.1] (+6.9 % [+6.9, +6.9]*)" in text
 
 
-def test_table_c_aggregates_seeds_with_confidence_intervals():
+def test_table_c_intervals_resample_scenes_not_records():
+    """Two scenes of ten consecutive frames each, errors 1 and 3: resampling scenes gives an interval
+    from about 1 to 3; resampling the 20 records as if independent would give about 2 +- 0.45."""
+    from benchmarks.table_c import aggregate
+
+    scenes = ["a"] * 10 + ["b"] * 10
+    spread = [-1.0] * 10 + [1.0] * 10
+    rob = table_c_job("Rob-ours", "adversarial", 2.0, 0.3, scenes=scenes, spread=spread)
+    ade = aggregate([rob], replicates=400)["g"]["Rob-ours"]["cells"]["none"]["minADE_5"]
+    assert ade["mean"] == pytest.approx(2.0) and ade["scenes"] == 2
+    assert ade["lo"] < 1.2 and ade["hi"] > 2.8
+
+
+def test_table_c_aggregates_seeds_with_paired_scene_intervals():
     from benchmarks.table_c import aggregate, table
 
-    rob = [table_c_job("Rob-ours", "adversarial", a, 0.3, s) for s, a in enumerate([2.3, 2.4, 2.35])]
-    benign = [table_c_job("Benign", "benign", a, 0.3, s) for s, a in enumerate([1.8, 1.85, 1.83])]
-    summary = aggregate(rob + benign)["g"]
+    spread = [0.4, -0.4, 0.6, -0.6]  # scene-level noise shared by every model: cancels when paired
+    rob = [
+        table_c_job("Rob-ours", "adversarial", a, 0.3, s, spread=spread)
+        for s, a in enumerate([2.3, 2.4, 2.35])
+    ]
+    benign = [
+        table_c_job("Benign", "benign", a, 0.3, s, spread=spread) for s, a in enumerate([1.8, 1.85, 1.83])
+    ]
+    summary = aggregate(rob + benign, replicates=300)["g"]
     ade = summary["Rob-ours"]["cells"]["none"]["minADE_5"]
-    # mean 2.35, sd 0.05, t(0.975, 2) = 4.3027: half-width 4.3027 * 0.05 / sqrt(3) = 0.1242
-    assert ade["mean"] == pytest.approx(2.35) and ade["ci95"] == pytest.approx(0.12421, abs=1e-4)
-    assert ade["diff"] == pytest.approx(2.35 - 1.8266667, abs=1e-6) and ade["p_value"] < 0.05
-    assert summary["Rob-ours"]["cells"]["none"]["MR_5"]["p_value"] is None  # no spread, no test
-    assert "| Rob-ours | 3 | none | 2.35 ± 0.12 (+0.52*) |" in table(rob + benign)
-    noisy = [table_c_job("Rob-ours", "adversarial", a, 0.3, s) for s, a in enumerate([1.2, 2.4, 2.0])]
-    assert aggregate(noisy + benign)["g"]["Rob-ours"]["cells"]["none"]["minADE_5"]["p_value"] > 0.05
+    assert ade["mean"] == pytest.approx(2.35) and ade["n"] == 3 and ade["seed_sd"] == pytest.approx(0.05)
+    assert ade["lo"] < 2.2 and ade["hi"] > 2.5  # the scenes' spread
+    assert ade["diff"] == pytest.approx(2.35 - 1.8266667, abs=1e-6)
+    # paired over the same scenes, the shared scene noise cancels: a tight interval around the difference
+    assert ade["diff_lo"] == pytest.approx(ade["diff"], abs=1e-6) and ade["diff_hi"] == pytest.approx(
+        ade["diff"], abs=1e-6
+    )
+    assert "| Rob-ours | 3 | none | 2.35 [" in table(rob + benign, replicates=100)
+    other_scenes = table_c_job("Benign", "benign", 1.8, 0.3, scenes=("x", "y", "z", "z"))
+    unpaired = aggregate([rob[0], other_scenes], replicates=100)["g"]["Rob-ours"]["cells"]["none"]["minADE_5"]
+    assert "lo" in unpaired and "diff_lo" not in unpaired  # no paired interval across other scenes
 
 
 def test_table_c_groups_by_the_resolved_model_and_data_config():
