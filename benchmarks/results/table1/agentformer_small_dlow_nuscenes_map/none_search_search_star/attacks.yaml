@@ -7,7 +7,7 @@ none:
 search:
   _target_: advdo.search.Search
   bounds: stats
-  stats: .cache/bounds-nuscenes-f47436f9897a.json
+  stats: .cache/bounds-nuscenes-3b518abb035b.json
   steps: 30
   step_size: 0.05
   max_offset: 1.0

@@ -12,8 +12,9 @@ eval:
   max_batches: null
   figures: 0
   figure_scenes: 4
-  progress: false
+  progress: true
   records: true
+  score_draws: 1
   realism:
     tol: 0.1
     iterations: 30

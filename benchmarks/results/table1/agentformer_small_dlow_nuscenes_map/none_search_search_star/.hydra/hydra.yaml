@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: /work/run/benchmarks/results/table1/agentformer_small_dlow_nuscenes_map/none_search_search_star
+    dir: benchmarks/results/table1/agentformer_small_dlow_nuscenes_map_rerun/none_search_search_star
   sweep:
     dir: outputs/${task_name}/multiruns/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
@@ -110,21 +110,20 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=/work/run/benchmarks/results/table1/agentformer_small_dlow_nuscenes_map/none_search_search_star
+    - hydra.run.dir=benchmarks/results/table1/agentformer_small_dlow_nuscenes_map_rerun/none_search_search_star
     - hydra.mode=RUN
     task:
     - ckpt_path=pretrained/agentformer_small_dlow_nuscenes_map.ckpt
     - data=nuscenes
     - data.test_split=val
-    - attacks=[none,search,search_star]
     - eval.records=true
     - eval.figures=0
-    - eval.progress=false
     - logger=none
+    - attacks=[none,search,search_star]
   job:
     name: eval
     chdir: false
-    override_dirname: attacks=[none,search,search_star],ckpt_path=pretrained/agentformer_small_dlow_nuscenes_map.ckpt,data.test_split=val,data=nuscenes,eval.figures=0,eval.progress=false,eval.records=true,logger=none
+    override_dirname: attacks=[none,search,search_star],ckpt_path=pretrained/agentformer_small_dlow_nuscenes_map.ckpt,data.test_split=val,data=nuscenes,eval.figures=0,eval.records=true,logger=none
     id: ???
     num: ???
     config_name: eval
@@ -149,7 +148,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/run/benchmarks/results/table1/agentformer_small_dlow_nuscenes_map/none_search_search_star
+    output_dir: /work/run/benchmarks/results/table1/agentformer_small_dlow_nuscenes_map_rerun/none_search_search_star
     choices:
       paths: default
       logger: none

@@ -1,8 +1,7 @@
 - ckpt_path=pretrained/agentformer_small_dlow_nuscenes_map.ckpt
 - data=nuscenes
 - data.test_split=val
-- attacks=[none,search,search_star]
 - eval.records=true
 - eval.figures=0
-- eval.progress=false
 - logger=none
+- attacks=[none,search,search_star]
