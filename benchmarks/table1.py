@@ -175,6 +175,15 @@ def _num(x: float | None) -> str:
     return "-" if x is None else f"{x:.3f}"
 
 
+def _paper_ref(p: Sequence[float] | None) -> str:
+    """A paper row: its two errors in metres, the rates (MR, ORR[, VR]) in percent; '-' where none."""
+    return " / ".join([f"{x:.2f}" for x in p[:2]] + [_pct(x) for x in p[2:]]) if p else "-"
+
+
+def _planning_cells(row: dict) -> list[str]:
+    return [(_pct if k.startswith(("PI-MR", "PI-ORR")) else _num)(row.get(k)) for k in PLANNING]
+
+
 def _cell(metric: str, e: dict) -> str:
     fmt = _pct if metric.startswith(("MR", "ORR")) else _num
     return f"{fmt(e['value'])} [{fmt(e['lo'])}, {fmt(e['hi'])}]"
@@ -194,8 +203,7 @@ def markdown(out: dict) -> str:
         "|---|" + "---|" * len(METRICS) + "---|---:|---:|---|",
     ]
     for attack, row in out["rows"].items():
-        p = paper.get(attack)
-        ref = f"{p[0]:.2f} / {p[1]:.2f} / {_pct(p[2])} / {_pct(p[3])} / {_pct(p[4])}" if p else "-"
+        ref = _paper_ref(paper.get(attack))
         change = row["minADE_5_change"]
         lines.append(
             f"| {attack} | "
@@ -217,9 +225,8 @@ def markdown(out: dict) -> str:
     ]
     paper_planning = PAPER_PLANNING.get(paper_key(out["victim"]) or "", {})
     for attack, row in out["rows"].items():
-        pp = paper_planning.get(attack)
-        ref = f"{pp[0]:.2f} / {pp[1]:.2f} / {_pct(pp[2])} / {_pct(pp[3])}" if pp else "-"
-        parts = [(_pct if k.startswith(("PI-MR", "PI-ORR")) else _num)(row[k]) for k in PLANNING]
+        ref = _paper_ref(paper_planning.get(attack))
+        parts = _planning_cells(row)
         eff = row["PI_effective_agents_5"]
         ds, dsa = row["delta_sensitivity"], row["delta_sensitivity_abs"]
         lines.append(
@@ -263,8 +270,7 @@ def combined_markdown(tables: Sequence[dict]) -> str:
     for out in tables:
         paper = out["paper"]
         for attack in [a for a in ATTACKS if a in out["rows"]]:
-            row, p = out["rows"][attack], paper.get(attack)
-            ref = f"{p[0]:.2f} / {p[1]:.2f} / {_pct(p[2])} / {_pct(p[3])} / {_pct(p[4])}" if p else "-"
+            row, ref = out["rows"][attack], _paper_ref(paper.get(attack))
             change = row["minADE_5_change"]
             lines.append(
                 f"| {out['victim']} | {attack} | {_cell('minADE_5', row['minADE_5'])} | "
@@ -294,9 +300,8 @@ def combined_markdown(tables: Sequence[dict]) -> str:
     for out in tables:
         paper = PAPER_PLANNING.get(paper_key(out["victim"]) or "", {})
         for attack in [a for a in ATTACKS if a in out["rows"]]:
-            row, p = out["rows"][attack], paper.get(attack)
-            ref = f"{p[0]:.2f} / {p[1]:.2f} / {_pct(p[2])} / {_pct(p[3])}" if p else "-"
-            parts = [(_pct if k.startswith(("PI-MR", "PI-ORR")) else _num)(row.get(k)) for k in PLANNING]
+            row, ref = out["rows"][attack], _paper_ref(paper.get(attack))
+            parts = _planning_cells(row)
             lines.append(
                 f"| {out['victim']} | {attack} | "
                 + " | ".join(parts)

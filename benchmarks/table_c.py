@@ -244,11 +244,13 @@ def cell(metric: str, entry: dict | None) -> str:
     return text
 
 
-def table(jobs: list[dict], replicates: int = bootstrap.DEFAULT_REPLICATES) -> str:
+def table(
+    jobs: list[dict], replicates: int = bootstrap.DEFAULT_REPLICATES, summary: dict | None = None
+) -> str:
     """Markdown: one block per model + data config group, rows label x attack over the label's seeds
     (mean [95 % scene-bootstrap CI]), brackets: difference to the Benign row, paired over scenes, * where
-    its CI excludes 0."""
-    summary = aggregate(jobs, replicates)
+    its CI excludes 0. `summary`: `aggregate(jobs)` if already computed (the bootstrap is not redone)."""
+    summary = summary or aggregate(jobs, replicates)
     first = {}
     for job in jobs:
         first.setdefault(job.get("group") or f"{job['model']}/{job['data']}", job)
@@ -306,18 +308,19 @@ def main() -> None:
         ]
     out = args.out or args.multirun
     out.mkdir(parents=True, exist_ok=True)
+    summary = aggregate(jobs)
     text = (
         f"# Table C: adversarial training (test split, attacks {', '.join(args.attacks)}, "
         f"{args.steps or 'their own'} steps; attacked scenes; mean over seeds [95 % CI, bootstrap over "
         "scenes]; brackets: difference to the Benign model, paired over scenes, * where its CI excludes 0)"
-        "\n\n" + table(jobs)
+        "\n\n" + table(jobs, summary=summary)
     )
     (out / "table_c.md").write_text(text)
-    summary = {
+    written = {
         "jobs": [{k: v for k, v in job.items() if k != "records"} for job in jobs],
-        "aggregate": aggregate(jobs),
+        "aggregate": summary,
     }
-    (out / "table_c.json").write_text(json.dumps(summary, indent=2, sort_keys=True, default=str))
+    (out / "table_c.json").write_text(json.dumps(written, indent=2, sort_keys=True, default=str))
     print(text)
     print(f"written: {out / 'table_c.md'}, {out / 'table_c.json'}")
 
