@@ -1,7 +1,7 @@
 """The paper's Table C from a multirun of the robust-training experiments: Markdown + JSON.
 
 python -m benchmarks.table_c <multirun dir> [--attacks none search advdo_opt_init [adaptive]] [--steps N]
-                             [--max-batches N] [--subset-attacks adaptive] [--subset-batches 36]
+                             [--max-batches N] [--subset-attacks adaptive] [--subset-stride 8]
                              [--out DIR]
 
 e.g. after `python train.py -m experiment=benign,rob_search,rob_ours [model=... data=...]`. Every job dir
@@ -16,11 +16,11 @@ one scene are never treated as independent), and in brackets the difference to t
 under the same attack, paired over the same scenes, with a * where its CI excludes 0. Columns minADE_K /
 minFDE_K / MR_K / ORR_K over the attacked scenes. A metric without records (a multi-frame attack) gets
 the mean over seeds only.
-The adaptive evaluation (`--attacks ... adaptive`, ~40 paper-setting attacks per batch) runs on the
-first --subset-batches test batches only (36: about 510 attacked nuScenes val scenes, a clustered sample
-of about 45 of val's 185 scenes: its interval covers those scenes, not val), the others on the whole split
-(or --max-batches). Writes table_c.md and table_c.json into --out (default: the multirun dir). For
-Table C of a released predictor use `benchmarks.robust_grid` (a strided subset of every scene).
+The adaptive evaluation (`--attacks ... adaptive`, ~40 paper-setting attacks per batch) runs on every
+--subset-stride-th record of each scene of the test split (8: nuScenes val's 579 records of all 185
+scenes, as `benchmarks.robust_grid`'s adaptive rows), the others on the whole split (or --max-batches).
+Writes table_c.md and table_c.json into --out (default: the multirun dir). For Table C of a released
+predictor use `benchmarks.robust_grid` (a strided subset of every scene for every attack).
 """
 
 from __future__ import annotations
@@ -88,33 +88,39 @@ def evaluate_job(
     steps: int | None,
     max_batches: int | None,
     subset_attacks: tuple[str, ...] = (),
-    subset_batches: int | None = None,
+    subset_stride: int = 8,
 ) -> dict:
     """The job's best checkpoint under `attacks` (first `max_batches` test batches), with per-scene records;
-    the attacks named in `subset_attacks` (the costly adaptive evaluation) on the first `subset_batches`
-    batches only."""
+    the attacks named in `subset_attacks` (the costly adaptive evaluation) on every `subset_stride`-th
+    record of each scene of the test split (all its scenes, not the first batches' few)."""
+    if not isinstance(subset_stride, int) or subset_stride < 1:
+        raise ValueError(f"--subset-stride must be an integer >= 1, got {subset_stride!r}")
     cfg = job_config(job)
     ckpt = best_checkpoint(job)
     predictor, _ = load_predictor(ckpt, key=f"multirun job {job.name}")
-    datamodule = datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=cfg.get("seed") or 0)
+    seed = cfg.get("seed") or 0
+    datamodule = datamodule_from_config(cfg.data, cfg.paths.cache_dir, seed=seed)
+    # strided twice = every (a * b)-th record of each scene: the ranks are per scene (loaded when used)
+    thinned = OmegaConf.merge(cfg.data, {"test_stride": cfg.data.get("test_stride", 1) * subset_stride})
+    subset_data = datamodule_from_config(thinned, cfg.paths.cache_dir, seed=seed)
     built = build_attacks(attacks, datamodule, cfg.data, cfg.paths.cache_dir, key="--attacks")
     built = {n: with_steps(a, steps, "--steps") if hasattr(a, "steps") else a for n, a in built.items()}
     results: dict = {}
     records: dict[str, dict[str, list]] = {}
-    for names, batches in (
-        ([n for n in built if n not in subset_attacks], max_batches),
-        ([n for n in built if n in subset_attacks], subset_batches),
+    for names, data, batches in (
+        ([n for n in built if n not in subset_attacks], datamodule, max_batches),
+        ([n for n in built if n in subset_attacks], subset_data, None),
     ):
         if names:
             results.update(
                 evaluate_attacks(
                     predictor,
-                    datamodule.test_dataloader(),
+                    data.test_dataloader(),
                     {n: built[n] for n in names},
                     cfg.data.num_samples,
                     max_batches=batches,
                     progress=False,
-                    seed=cfg.get("seed") or 0,
+                    seed=seed,
                     records=records,
                 )
             )
@@ -285,10 +291,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=None, help="PGD steps (default: the attacks' own)")
     parser.add_argument("--max-batches", type=int, default=None, help="only the first test batches")
     parser.add_argument(
-        "--subset-attacks", nargs="*", default=["adaptive"], help="attacks run on --subset-batches only"
+        "--subset-attacks", nargs="*", default=["adaptive"], help="attacks run on the --subset-stride subset"
     )
     parser.add_argument(
-        "--subset-batches", type=int, default=36, help="first test batches of the subset attacks"
+        "--subset-stride", type=int, default=8, help="the subset attacks' every k-th record of each scene"
     )
     parser.add_argument("--out", type=Path, default=None, help="output dir (default: the multirun dir)")
     args = parser.parse_args()
@@ -302,7 +308,7 @@ def main() -> None:
                 args.steps,
                 args.max_batches,
                 tuple(args.subset_attacks),
-                args.subset_batches,
+                args.subset_stride,
             )
             for job in job_dirs(args.multirun)
         ]

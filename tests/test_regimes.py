@@ -590,18 +590,32 @@ def test_deterministic_attack_draws_the_same_latents_every_step():
     assert not torch.equal(free._predict(model, batch, 5, 0), free._predict(model, batch, 5, 0))
 
 
-def test_table_c_runs_subset_attacks_on_the_first_batches_only(tmp_path):
+def test_table_c_runs_subset_attacks_on_a_strided_subset_of_every_scene(tmp_path, data_root, cache_dir):
+    """The adaptive-style subset is every 8th record of each val scene (all scenes), not the first batches:
+    real nuScenes val, whose scenes are runs of consecutive frames, with the released LSTM."""
+    import shutil
+
+    import numpy as np
     from omegaconf import OmegaConf
 
     from benchmarks.table_c import evaluate_job
+    from data.datamodule import strided
 
     job = tmp_path / "0"
-    overrides = ["regime=benign", "trainer.max_epochs=1", *TINY, "data.num_test=24", "data.eval_batch_size=8"]
-    cfg = compose_config("train", [*overrides, "robustness.attacks=[]"], output_dir=job)
-    train(cfg)
-    (job / ".hydra").mkdir()
+    overrides = ["data=nuscenes", "data.test_split=val", "data.use_maps=false", "data.eval_batch_size=64"]
+    overrides += ["model=lstm", "regime=benign", "logger=none", "robustness.attacks=[]"]
+    cfg = compose_config("train", [*overrides, f"paths.cache_dir={cache_dir}"], output_dir=job)
+    (job / ".hydra").mkdir(parents=True)
     OmegaConf.save(cfg, job / ".hydra" / "config.yaml")
-    out = evaluate_job(job, ["none", "advdo_opt_end"], 1, None, ("advdo_opt_end",), 1)
-    assert list(out["results"]) == ["none", "advdo_opt_end"]
-    assert out["results"]["none"]["scenes"] == 24  # 3 batches of 8
-    assert out["results"]["advdo_opt_end"]["scenes"] == 8  # the first batch only
+    (job / "checkpoints").mkdir()
+    shutil.copy("pretrained/lstm_nuscenes.ckpt", job / "checkpoints" / "last.ckpt")
+    out = evaluate_job(job, ["none", "advdo_opt_init"], 1, 1, ("advdo_opt_init",), 8)
+    assert list(out["results"]) == ["none", "advdo_opt_init"]
+    assert out["results"]["none"]["scenes"] == 64  # --max-batches 1: the first batch
+    val = datamodule_from_config(cfg.data, cache_dir).dataset("test")
+    subset = strided(val, 8)
+    expected = set(zip(subset.arrays.scene_name, np.asarray(subset.arrays.frame).tolist(), strict=True))
+    rows = out["records"]["advdo_opt_init"]
+    got = list(zip(rows["scene"], rows["frame"], strict=True))
+    assert set(got) <= expected and len(got) == len(set(got))  # stride-8 records, each once
+    assert len(set(rows["scene"])) > 100  # of 185; the first 579 records of val hold 35
