@@ -220,6 +220,8 @@ def aggregate(jobs: list[dict], replicates: int = bootstrap.DEFAULT_REPLICATES) 
                         ref = [v for v in ref if v is not None]
                         if ref:
                             entry["diff"] = entry["mean"] - float(np.mean(ref))
+                    # with records: the same mean (the records' agent-weighted means are the metrics),
+                    # now with its scene CI, and the difference paired over scenes
                     entry |= scene_intervals(members, reference, attack, key, replicates)
                     cells[attack][key] = entry
             out[group][label] = {"cells": cells, "seeds": sorted(m.get("seed", 0) for m in members)}

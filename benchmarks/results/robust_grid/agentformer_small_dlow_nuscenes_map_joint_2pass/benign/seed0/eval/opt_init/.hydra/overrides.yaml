@@ -1,0 +1,9 @@
+- ckpt_path=/work/run/benchmarks/results/robust_grid/agentformer_small_dlow_nuscenes_map_joint_2pass/benign/seed0/weights.ckpt
+- data=nuscenes
+- data.test_split=val
+- data.test_stride=4
+- attacks=[opt_init]
+- eval.records=true
+- eval.figures=0
+- eval.progress=false
+- logger=none

@@ -1,0 +1,4 @@
+- victim=agentformer_small_dlow_nuscenes_map_joint_2pass
+- experiment=rob_ours_tuned
+- seed=0
+- logger=none

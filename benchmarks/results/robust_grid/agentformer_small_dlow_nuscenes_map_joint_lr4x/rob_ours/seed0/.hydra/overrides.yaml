@@ -1,0 +1,4 @@
+- victim=agentformer_small_dlow_nuscenes_map_joint_lr4x
+- experiment=rob_ours
+- seed=0
+- logger=none

@@ -1,0 +1,9 @@
+- ckpt_path=/work/run/benchmarks/results/robust_grid/agentformer_small_dlow_nuscenes_map_joint_lr4x/rob_ours/seed0/weights.ckpt
+- data=nuscenes
+- data.test_split=val
+- data.test_stride=4
+- attacks=[none]
+- eval.records=true
+- eval.figures=0
+- eval.progress=false
+- logger=none

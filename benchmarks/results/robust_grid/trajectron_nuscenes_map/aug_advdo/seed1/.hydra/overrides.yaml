@@ -1,0 +1,4 @@
+- victim=trajectron_nuscenes_map
+- experiment=aug_advdo
+- seed=1
+- logger=none

@@ -1,0 +1,9 @@
+- ckpt_path=/work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/aug_advdo/seed1/weights.ckpt
+- data=nuscenes
+- data.test_split=val
+- data.test_stride=4
+- attacks=[search_star]
+- eval.records=true
+- eval.figures=0
+- eval.progress=false
+- logger=none

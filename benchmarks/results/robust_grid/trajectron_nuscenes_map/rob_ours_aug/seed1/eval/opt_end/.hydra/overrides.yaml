@@ -1,0 +1,9 @@
+- ckpt_path=/work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_ours_aug/seed1/weights.ckpt
+- data=nuscenes
+- data.test_split=val
+- data.test_stride=4
+- attacks=[opt_end]
+- eval.records=true
+- eval.figures=0
+- eval.progress=false
+- logger=none

@@ -1,0 +1,4 @@
+- victim=trajectron_nuscenes_map
+- experiment=rob_ours_sparse_fast
+- seed=1
+- logger=none

@@ -1,0 +1,10 @@
+- ckpt_path=/work/run/benchmarks/results/robust_grid/trajectron_nuscenes_map/rob_search/seed0/weights.ckpt
+- data=nuscenes
+- data.test_split=val
+- data.test_stride=8
+- attacks=[adaptive]
+- +attack_overrides.adaptive.steps=30
+- eval.records=true
+- eval.figures=0
+- eval.progress=false
+- logger=none

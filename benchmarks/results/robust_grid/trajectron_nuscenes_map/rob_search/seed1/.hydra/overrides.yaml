@@ -1,0 +1,4 @@
+- victim=trajectron_nuscenes_map
+- experiment=rob_search
+- seed=1
+- logger=none
