@@ -29,6 +29,8 @@ PRETRAINED = Path(__file__).resolve().parents[1] / "pretrained"
 RELEASES = {
     "agentformer_small_dlow_nuscenes_map": "models.dlow.AgentFormerDLow",
     "agentformer_small_dlow_nuscenes_nomap": "models.dlow.AgentFormerDLow",  # the paper's no-map AgentFormer
+    "agentformer_small_dlow_nuscenes_map_benign": "models.dlow.AgentFormerDLow",  # Table C's Benign control
+    "agentformer_small_dlow_nuscenes_map_rob_search": "models.dlow.AgentFormerDLow",  # Rob-search, seed 0
     "trajectron_nuscenes_map": "models.trajectron.Trajectron",
     "trajectron_nuscenes_nomap": "models.trajectron.Trajectron",  # the paper's no-map Trajectron++
     "trajectron_nuscenes_map_benign": "models.trajectron.Trajectron",  # Table C's Benign control
