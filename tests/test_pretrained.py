@@ -31,6 +31,7 @@ RELEASES = {
     "agentformer_small_dlow_nuscenes_nomap": "models.dlow.AgentFormerDLow",  # the paper's no-map AgentFormer
     "agentformer_small_dlow_nuscenes_map_benign": "models.dlow.AgentFormerDLow",  # Table C's Benign control
     "agentformer_small_dlow_nuscenes_map_rob_search": "models.dlow.AgentFormerDLow",  # Rob-search, seed 0
+    "agentformer_small_dlow_nuscenes_map_rob_ours": "models.dlow.AgentFormerDLow",  # Rob-ours, seed 0
     "trajectron_nuscenes_map": "models.trajectron.Trajectron",
     "trajectron_nuscenes_nomap": "models.trajectron.Trajectron",  # the paper's no-map Trajectron++
     "trajectron_nuscenes_map_benign": "models.trajectron.Trajectron",  # Table C's Benign control
