@@ -32,6 +32,9 @@ RELEASES = {
     "agentformer_small_dlow_nuscenes_map_benign": "models.dlow.AgentFormerDLow",  # Table C's Benign control
     "agentformer_small_dlow_nuscenes_map_rob_search": "models.dlow.AgentFormerDLow",  # Rob-search, seed 0
     "agentformer_small_dlow_nuscenes_map_rob_ours": "models.dlow.AgentFormerDLow",  # Rob-ours, seed 0
+    "agentformer_small_dlow_nuscenes_map_aug": "models.dlow.AgentFormerDLow",  # Aug-AdvDO, seed 0
+    "agentformer_small_dlow_nuscenes_map_rob_ours_aug": "models.dlow.AgentFormerDLow",  # Rob-ours + aug
+    "agentformer_small_dlow_nuscenes_map_robusttraj": "models.dlow.AgentFormerDLow",  # RobustTraj-style
     "trajectron_nuscenes_map": "models.trajectron.Trajectron",
     "trajectron_nuscenes_nomap": "models.trajectron.Trajectron",  # the paper's no-map Trajectron++
     "trajectron_nuscenes_map_benign": "models.trajectron.Trajectron",  # Table C's Benign control
