@@ -21,6 +21,7 @@ import torch
 from hydra.experimental.callback import Callback
 from hydra.utils import get_class, instantiate
 from lightning.pytorch.callbacks import LearningRateMonitor
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from data.datamodule import TrajectoryDataModule, datamodule_from_config
@@ -158,7 +159,14 @@ def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
     if not cfg.train and cfg.get("ckpt_path") is None and module.predictor.trainable:
         log.warning("train=false without ckpt_path: testing an untrained %s", type(module.predictor).__name__)
     if cfg.train:
-        trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
+        try:
+            trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
+        except SIGTERMException:
+            # Lightning ends a fit stopped by SIGTERM with SystemExit(None), exit status 0, so a stopped
+            # run looked finished to a scheduler (and to benchmarks.robust_grid)
+            last = output_dir / "checkpoints" / "last.ckpt"
+            resume = f"resume with ckpt_path={last}" if last.is_file() else "no epoch had finished"
+            raise SystemExit(f"error: training stopped by SIGTERM ({resume})") from None
         metrics.update(_scalars(trainer.callback_metrics))
         metrics.update(selected_val_metrics(trainer, module, datamodule))
     if cfg.get("test"):

@@ -1,7 +1,10 @@
 """The training spine end to end: smoke runs per model, outputs, resume, test-only runs, real data."""
 
 import json
+import os
+import signal
 
+import lightning as L
 import pytest
 import torch
 
@@ -253,3 +256,22 @@ def test_augmentation_without_vehicles_is_refused(data_root, tmp_path):
         ValueError, match="regime=augment augments vehicles only, but the train split of data=eth_ucy"
     ):
         train(cfg)
+
+
+class SigtermAtBatch(L.Callback):
+    """Sends this process a real SIGTERM during the second training batch, as a scheduler would."""
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if batch_idx == 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+
+def test_training_stopped_by_sigterm_exits_with_an_error(tmp_path):
+    """Lightning ends such a fit with exit status 0; a stopped run must not look finished."""
+    overrides = ["regime=benign", "trainer.max_epochs=2", *TINY, *NO_ATTACKS, "test=false"]
+    overrides.append("+callbacks.sigterm._target_=tests.test_train.SigtermAtBatch")
+    with pytest.raises(SystemExit) as stopped:
+        train(compose_config("train", overrides, output_dir=tmp_path))
+    assert stopped.value.code not in (None, 0)
+    assert "stopped by SIGTERM (no epoch had finished)" in str(stopped.value.code)
+    assert not (tmp_path / "metrics.json").exists()
