@@ -307,6 +307,8 @@ def train(job: Job, d: Path, extra: Sequence[str], log: Path, env: dict[str, str
     if last.is_file():
         command.append(f"ckpt_path={last}")
     seconds = run_logged(command, log, env)
+    if not last.is_file():  # a RuntimeError, so that the grid marks this job failed and goes on
+        raise RuntimeError(f"train.py exited 0 but wrote no {last}: no weights to evaluate (log: {log})")
     steps_done = load_checkpoint(last, key="robust_grid job checkpoint").get("global_step")
     extract_weights(last, d / "weights.ckpt")
     metrics = json.loads((d / "metrics.json").read_text()) if (d / "metrics.json").is_file() else {}

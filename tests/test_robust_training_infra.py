@@ -341,6 +341,16 @@ def test_grid_resumes_training_from_last_ckpt_and_evaluates_existing_weights(mon
     assert [c[1] for c in commands[2:]] == ["eval.py"]  # trained already: only evaluated
 
 
+def test_grid_job_whose_training_left_no_checkpoint_fails_alone(monkeypatch, tmp_path):
+    """A train.py that exits 0 without a checkpoint (Lightning stopped by a signal did, before train.py
+    said so) is a failed job, the error the grid reports and goes on after, not a crash of the grid."""
+    monkeypatch.setattr(robust_grid, "run_logged", lambda command, log, env: 1.0)
+    job = robust_grid.Job("trajectron_nuscenes_map", "benign", 0)
+    with pytest.raises(RuntimeError, match="wrote no .*last.ckpt: no weights to evaluate"):
+        robust_grid.run_job(job, tmp_path, ["none"], 4, [], [], 1)
+    assert not (job.dir(tmp_path) / "weights.ckpt").exists()
+
+
 def test_grid_enters_a_finished_evaluation_it_has_no_result_of_instead_of_rerunning_it(monkeypatch, tmp_path):
     commands = _fake_runs(monkeypatch, tmp_path)
     job = robust_grid.Job("trajectron_nuscenes_map", "benign", 0)
