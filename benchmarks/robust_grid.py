@@ -18,9 +18,11 @@ Resumable at every level, so a stopped session loses at most the epoch in progre
 - a job with `weights.ckpt` (its final predictor weights, release layout) but no evaluation is evaluated;
 - an evaluation that finished but is missing from `result.json` (stopped in between) is entered, not rerun.
 `--hours` stops starting new jobs after that much wall time (a piece of the experiment); running jobs
-finish. After each job the victim's `table.md` / `table.json` are rewritten from every finished job:
-mean over seeds, 95 % CI by a bootstrap over scenes (`trainers.bootstrap`, the same scene draws for
-every job, so differences are paired), the seeds' spread, and the difference to the Benign row.
+finish. A job that fails (a command's error, an unreadable file) is reported `[failed]` and the others go
+on; the grid then exits 1, naming the failed jobs.
+After each job the victim's `table.md` / `table.json` are rewritten from every finished job: mean over
+seeds, 95 % CI by a bootstrap over scenes (`trainers.bootstrap`, the same scene draws for every job, so
+differences are paired), the seeds' spread, and the difference to the Benign row.
 """
 
 from __future__ import annotations
@@ -212,7 +214,7 @@ def run_job(
     d = job.dir(root)
     d.mkdir(parents=True, exist_ok=True)
     result_path = d / "result.json"
-    result = json.loads(result_path.read_text()) if result_path.is_file() else None
+    result = read_json(result_path) if result_path.is_file() else None
     if result is not None and all(a in result["attacks"] for a in attacks):
         return result
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
@@ -307,7 +309,7 @@ def train(job: Job, d: Path, extra: Sequence[str], log: Path, env: dict[str, str
     if last.is_file():
         command.append(f"ckpt_path={last}")
     seconds = run_logged(command, log, env)
-    if not last.is_file():  # a RuntimeError, so that the grid marks this job failed and goes on
+    if not last.is_file():  # this job fails; the grid goes on with the others
         raise RuntimeError(f"train.py exited 0 but wrote no {last}: no weights to evaluate (log: {log})")
     steps_done = load_checkpoint(last, key="robust_grid job checkpoint").get("global_step")
     extract_weights(last, d / "weights.ckpt")
@@ -323,17 +325,31 @@ def train(job: Job, d: Path, extra: Sequence[str], log: Path, env: dict[str, str
     shutil.rmtree(d / "checkpoints")  # optimizer state is not needed once the weights are out
 
 
+def read_json(path: Path) -> dict:
+    """A grid file's JSON, or a ValueError that names the file and how to recover."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise ValueError(
+            f"{path}: unreadable ({err}); delete it and rerun the job: finished training and "
+            "evaluations are reused, only what this file recorded is redone"
+        ) from None
+
+
 def finished(root: Path, victim: str) -> list[dict]:
-    """Results of the victim's finished jobs, with their records."""
+    """Results of the victim's finished jobs, with their records. A job whose files are unreadable is
+    left out of the table with a warning naming the file, so one damaged job does not hide the others."""
     out = []
     for path in sorted((root / victim).glob("*/seed*/result.json")):
-        result = json.loads(path.read_text())
-        result["records"] = {
-            attack: json.loads((path.parent / "eval" / attack / "records.json").read_text())[
-                attack.split("@")[0]
-            ]
-            for attack in result["attacks"]
-        }
+        try:
+            result = read_json(path)
+            result["records"] = {
+                attack: read_json(path.parent / "eval" / attack / "records.json")[attack.split("@")[0]]
+                for attack in result["attacks"]
+            }
+        except (ValueError, KeyError) as err:
+            print(f"[left out of the table] {path.parent}: {err}", file=sys.stderr, flush=True)
+            continue
         out.append(result)
     return out
 
@@ -746,6 +762,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             raise SystemExit(f"--attack-stride {spec!r}: expected NAME=K with K a positive integer")
         strides[name] = int(k)
     start = time.monotonic()
+    failed: list[str] = []
 
     def work(job: Job) -> None:
         if time.monotonic() - start > args.hours * 3600:
@@ -756,8 +773,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             run_job(
                 job, args.root, args.attacks, args.stride, args.train_override, args.eval_override, 1, strides
             )
-        except RuntimeError as err:
-            print(f"[failed] {job.name}: {err}", flush=True)
+        except Exception as err:  # any job's failure (a failed command, a damaged result file) is its own
+            print(f"[failed] {job.name}: {type(err).__name__}: {err}", flush=True)
+            failed.append(job.name)
             return
         table(args.root, args.victim)
         print(f"[done] {job.name} ({(time.monotonic() - start) / 60:.1f} min)", flush=True)
@@ -768,6 +786,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         print(compare(args.root, args.victim, *args.compare))
     elif args.table or not jobs:
         print(markdown(table(args.root, args.victim)))
+    if failed:
+        names = ", ".join(failed)
+        raise SystemExit(f"{len(failed)} of {len(jobs)} jobs failed (see [failed] above): {names}")
 
 
 if __name__ == "__main__":

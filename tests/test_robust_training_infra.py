@@ -351,6 +351,25 @@ def test_grid_job_whose_training_left_no_checkpoint_fails_alone(monkeypatch, tmp
     assert not (job.dir(tmp_path) / "weights.ckpt").exists()
 
 
+def test_grid_job_with_a_damaged_result_file_fails_alone_and_the_grid_exits_1(monkeypatch, tmp_path, capsys):
+    """Any error inside one job (here its result.json was cut short) fails that job only: the next job
+    runs, the table is built from the readable jobs, and the grid's exit status says something failed."""
+    commands = _fake_runs(monkeypatch, tmp_path)
+    victim = "trajectron_nuscenes_map"
+    damaged = robust_grid.Job(victim, "benign", 0).dir(tmp_path) / "result.json"
+    damaged.parent.mkdir(parents=True)
+    damaged.write_text('{"job": "trajectron_nuscenes_map/benign/seed0", "attacks": {')
+    argv = ["--victim", victim, "--root", str(tmp_path), "--jobs", "benign:0", "rob_ours:0"]
+    with pytest.raises(SystemExit, match=r"1 of 2 jobs failed .*: trajectron_nuscenes_map/benign/seed0$"):
+        robust_grid.main([*argv, "--attacks", "none", "--workers", "1"])
+    out, err = capsys.readouterr()
+    assert f"[failed] {victim}/benign/seed0: ValueError: {damaged}: unreadable" in out
+    assert f"[done] {victim}/rob_ours/seed0" in out
+    assert f"[left out of the table] {damaged.parent}" in err
+    assert [c[1] for c in commands] == ["train.py", "eval.py"]  # rob_ours only
+    assert [job["row"] for job in robust_grid.finished(tmp_path, victim)] == ["rob_ours"]
+
+
 def test_grid_enters_a_finished_evaluation_it_has_no_result_of_instead_of_rerunning_it(monkeypatch, tmp_path):
     commands = _fake_runs(monkeypatch, tmp_path)
     job = robust_grid.Job("trajectron_nuscenes_map", "benign", 0)
