@@ -30,6 +30,7 @@ from models.checkpoint import (
     check_model_config,
     exit_on_checkpoint_error,
     instantiate_predictor,
+    last_checkpoint,
     load_checkpoint,
     load_weights,
     predictor_state,
@@ -164,7 +165,7 @@ def train(cfg: DictConfig) -> tuple[dict[str, float], dict[str, Any]]:
         except SIGTERMException:
             # Lightning ends a fit stopped by SIGTERM with SystemExit(None), exit status 0, so a stopped
             # run looked finished to a scheduler (and to benchmarks.robust_grid)
-            last = output_dir / "checkpoints" / "last.ckpt"
+            last = last_checkpoint(output_dir)
             resume = f"resume with ckpt_path={last}" if last.is_file() else "no epoch had finished"
             raise SystemExit(f"error: training stopped by SIGTERM ({resume})") from None
         metrics.update(_scalars(trainer.callback_metrics))

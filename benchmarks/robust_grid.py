@@ -44,7 +44,7 @@ import torch
 from omegaconf import OmegaConf
 
 from advdo.atomic import atomic_path, atomic_write_text
-from models.checkpoint import load_checkpoint
+from models.checkpoint import last_checkpoint, load_checkpoint
 from trainers import bootstrap
 from trainers.bootstrap import percent_ci
 
@@ -295,7 +295,7 @@ def finished_eval(out: Path, name: str, command: Sequence[str], weights: Path) -
 def train(job: Job, d: Path, extra: Sequence[str], log: Path, env: dict[str, str]) -> None:
     """Fine-tune the job (resuming from checkpoints/last.ckpt if a run was interrupted), then keep only
     its final predictor weights (`weights.ckpt`) and what it cost (`train.json`)."""
-    last, info_path = d / "checkpoints" / "last.ckpt", d / "train.json"
+    last, info_path = last_checkpoint(d), d / "train.json"
     command = [
         sys.executable,
         "train.py",

@@ -35,7 +35,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from data.datamodule import datamodule_from_config
-from models.checkpoint import exit_on_checkpoint_error, load_checkpoint
+from models.checkpoint import exit_on_checkpoint_error, last_checkpoint, load_checkpoint
 from trainers import bootstrap
 from trainers.module import load_predictor
 from trainers.regimes import build_attacks, with_steps
@@ -57,7 +57,7 @@ def job_dirs(multirun: Path) -> list[Path]:
 
 def best_checkpoint(job: Path) -> Path:
     """The ModelCheckpoint's best model (recorded in last.ckpt), else last.ckpt."""
-    last = job / "checkpoints" / "last.ckpt"
+    last = last_checkpoint(job)
     if not last.is_file():
         raise FileNotFoundError(f"{job}: no checkpoints/last.ckpt (was the job run with callbacks=none?)")
     state = load_checkpoint(last, key=f"multirun job {job.name}")

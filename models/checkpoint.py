@@ -58,6 +58,12 @@ class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
     """The checkpoint file does not exist."""
 
 
+def last_checkpoint(run_dir: str | Path) -> Path:
+    """Where a train.py run keeps the checkpoint to resume from: `conf/callbacks/default.yaml`'s
+    `last_checkpoint` callback writes it after every epoch (`ckpt_path=<run>/checkpoints/last.ckpt`)."""
+    return Path(run_dir) / "checkpoints" / "last.ckpt"
+
+
 def load_checkpoint(
     path: str | Path, key: str | None = "ckpt_path", map_location: Any = "cpu", expected: str = EXPECTED
 ) -> dict[str, Any]:

@@ -142,3 +142,14 @@ def test_every_regime_option_gives_a_training_loss(option, tiny_data):
     losses["loss"].backward()
     assert torch.isfinite(losses["loss"])
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in predictor.parameters())
+
+
+def test_the_resume_checkpoint_is_where_last_checkpoint_says(tmp_path):
+    """train.py's SIGTERM message, robust_grid and table_c find a run's resume checkpoint through
+    `last_checkpoint`; it must name the file the default callbacks write."""
+    from models.checkpoint import last_checkpoint
+
+    cfg = compose_config("train", [], output_dir=tmp_path)
+    callback = OmegaConf.to_container(cfg.callbacks.last_checkpoint, resolve=True)
+    written = f"{callback['dirpath']}/{callback['filename']}.ckpt"
+    assert written == str(last_checkpoint(tmp_path))
