@@ -507,8 +507,9 @@ def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax, paired) = plt.subplots(1, 2, figsize=(12, 4.8))
-    # tab20 and a marker per ten rows: no two rows of a grid (13 and counting) share colour and marker
+    fig, (ax, paired) = plt.subplots(1, 2, figsize=(15, 5.2))
+    # tab20 and a marker per ten rows: no two rows of a grid (13 and counting) share colour and marker;
+    # each point is labelled with its row's number in the legend (names overlapped once rows crowd)
     palette = plt.get_cmap("tab20").colors
     styles = {row: (palette[i % len(palette)], "osD^v"[(i // 10) % 5]) for i, row in enumerate(rows)}
 
@@ -523,34 +524,32 @@ def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str
             color=styles[row][0],
             label=label,
         )
+        number = str(list(rows).index(row) + 1)
+        axis.annotate(
+            number,
+            (scale * x["value"], scale * y["value"]),
+            fontsize=7,
+            xytext=(3, 3),
+            textcoords="offset points",
+        )
 
-    for row, cell in rows.items():
+    for number, (row, cell) in enumerate(rows.items(), start=1):
         seeds = len(cell["none"]["seeds"])
         bars(
             ax,
             row,
             cell["none"][metric],
             cell[attacked][metric],
-            label=f"{row} ({seeds} seed{'s' * (seeds > 1)})",
+            label=f"{number}: {row} ({seeds} seed{'s' * (seeds > 1)})",
         )
         goal_cell = out.get("goal", {}).get(row, {})
         if "clean_cost" in goal_cell and f"gain_removed/{attacked}" in goal_cell:
             bars(paired, row, goal_cell["clean_cost"], goal_cell[f"gain_removed/{attacked}"], scale=100.0)
-            paired.annotate(
-                row,
-                (
-                    100 * goal_cell["clean_cost"]["value"],
-                    100 * goal_cell[f"gain_removed/{attacked}"]["value"],
-                ),
-                fontsize=7,
-                xytext=(4, 4),
-                textcoords="offset points",
-            )
     ax.set_xlabel(f"clean {metric} (m)")
     ax.set_ylabel(f"{attacked} {metric} (m)")
     ax.set_title(f"{out['victim']}: clean vs attacked (95 % CI, bootstrap over scenes)", fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    fig.legend(*ax.get_legend_handles_labels(), loc="center right", fontsize=7)
     paired.fill_between(
         [min(paired.get_xlim()[0], -5.0), 3.0], 50, 100, color="green", alpha=0.08, label="goal"
     )
@@ -561,7 +560,7 @@ def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str
     paired.set_ylabel(f"share of Benign's {attacked} gain removed (%)")
     paired.set_title("against Benign, paired over the same scenes (95 % CI); shaded: the goal", fontsize=9)
     paired.grid(alpha=0.3)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.78, 1))
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
