@@ -275,3 +275,29 @@ def test_training_stopped_by_sigterm_exits_with_an_error(tmp_path):
     assert stopped.value.code not in (None, 0)
     assert "stopped by SIGTERM (no epoch had finished)" in str(stopped.value.code)
     assert not (tmp_path / "metrics.json").exists()
+
+
+def test_progress_is_logged_when_the_output_is_not_a_terminal(tmp_path, caplog):
+    """Under nohup or the grid (job.log) the progress bar draws nothing until the epoch ends; the
+    log_progress callback must say where the epoch is (pytest's captured stderr is not a terminal)."""
+    overrides = [*TINY, *NO_ATTACKS, "trainer.max_epochs=1", "test=false"]
+    overrides.append("callbacks.log_progress.interval_s=0")
+    with caplog.at_level("INFO", logger="trainers.progress"):
+        train(compose_config("train", overrides, output_dir=tmp_path))
+    lines = [r.getMessage() for r in caplog.records if r.name == "trainers.progress"]
+    assert len(lines) == 4  # 24 records in batches of 8, then the epoch's end
+    for line, batch in zip(
+        lines, ("batch 1/3 (33 %)", "batch 2/3 (67 %)", "batch 3/3 (100 %)"), strict=False
+    ):
+        assert line.startswith(f"epoch 1/1: {batch}, ") and "min left in the epoch, train/loss " in line
+    assert "~0.0 min left" in lines[2] and lines[3].startswith("epoch 1/1 done in")
+
+
+def test_progress_line_estimates_the_rest_of_the_epoch_at_the_same_pace():
+    from types import SimpleNamespace
+
+    from trainers.progress import LogProgress
+
+    trainer = SimpleNamespace(num_training_batches=10, current_epoch=1, max_epochs=3)
+    line = LogProgress.line(trainer, done=4, elapsed=120.0, outputs={"loss": torch.tensor(2.5)})
+    assert line == "epoch 2/3: batch 4/10 (40 %), 2.0 min, ~3.0 min left in the epoch, train/loss 2.500"

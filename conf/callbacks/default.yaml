@@ -19,6 +19,11 @@ last_checkpoint:
   enable_version_counter: false
 progress_bar:
   _target_: lightning.pytorch.callbacks.RichProgressBar
+# where the output is not a terminal (nohup, a cluster job, benchmarks.robust_grid's job.log) the bar
+# draws nothing until the epoch ends: log the batch count, elapsed time, ETA and loss every interval_s
+log_progress:
+  _target_: trainers.progress.LogProgress
+  interval_s: 300
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: epoch
