@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -38,6 +39,7 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -167,16 +169,43 @@ def parse_jobs(victim: str, specs: Sequence[str]) -> list[Job]:
     return jobs
 
 
-def run_logged(command: list[str], log: Path, env: dict[str, str]) -> float:
-    """Run `command` from the repository root, appending its output to `log`; seconds taken."""
+class Cost(NamedTuple):
+    """What a command cost: wall-clock seconds, and the CPU seconds (user + system) of its process and
+    threads. Wall time grows with how many jobs share the cores; CPU time hardly does, so the cost table's
+    ratios use it (it still depends on the CPU model, which train.json records)."""
+
+    seconds: float
+    cpu_seconds: float
+
+
+def run_logged(command: list[str], log: Path, env: dict[str, str]) -> Cost:
+    """Run `command` from the repository root, appending its output to `log`; what it cost."""
     start = time.perf_counter()
     with log.open("a") as out:
         out.write(f"\n$ {' '.join(command)}\n")
         out.flush()
-        proc = subprocess.run(command, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=env)
+        proc = subprocess.Popen(command, cwd=ROOT, stdout=out, stderr=subprocess.STDOUT, env=env)
+        try:  # wait4: this child's own resource usage, also while other grid workers run theirs
+            _, status, usage = os.wait4(proc.pid, 0)
+        except BaseException:  # interrupted: stop the command, as subprocess.run would
+            proc.kill()
+            proc.wait()
+            raise
+        proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
         raise RuntimeError(f"exit {proc.returncode}: {' '.join(command)} (log: {log})")
-    return time.perf_counter() - start
+    return Cost(time.perf_counter() - start, usage.ru_utime + usage.ru_stime)
+
+
+def cpu_model() -> str:
+    """The CPU's model name (Linux), or the platform's processor string."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def extract_weights(ckpt_path: Path, out: Path) -> None:
@@ -263,9 +292,9 @@ def run_job(
         ]
         entry = finished_eval(out, name, command, weights)
         if entry is None:
-            seconds = run_logged(command, log, env)
+            cost = run_logged(command, log, env)
             metrics = json.loads((out / "robustness.json").read_text())[name]
-            entry = {"metrics": metrics, "seconds": seconds}
+            entry = {"metrics": metrics, "seconds": cost.seconds, "cpu_seconds": cost.cpu_seconds}
         result["attacks"][attack] = {**entry, "stride": stride, "command": " ".join(command[1:])}
         atomic_write_text(result_path, json.dumps(result, indent=2))  # after every attack: nothing is lost
     return result
@@ -308,7 +337,7 @@ def train(job: Job, d: Path, extra: Sequence[str], log: Path, env: dict[str, str
     ]
     if last.is_file():
         command.append(f"ckpt_path={last}")
-    seconds = run_logged(command, log, env)
+    cost = run_logged(command, log, env)
     if not last.is_file():  # this job fails; the grid goes on with the others
         raise RuntimeError(f"train.py exited 0 but wrote no {last}: no weights to evaluate (log: {log})")
     steps_done = load_checkpoint(last, key="robust_grid job checkpoint").get("global_step")
@@ -317,10 +346,13 @@ def train(job: Job, d: Path, extra: Sequence[str], log: Path, env: dict[str, str
     previous = json.loads(info_path.read_text()) if info_path.is_file() else {}
     info = {
         "command": " ".join(command[1:]),
-        "seconds": previous.get("seconds", 0.0) + seconds,
+        "seconds": previous.get("seconds", 0.0) + cost.seconds,
         "optimizer_steps": steps_done,
+        "cpu": cpu_model(),
         "val": {k: v for k, v in metrics.items() if k.startswith("val")},
     }
+    if "seconds" not in previous or "cpu_seconds" in previous:  # a sum over pieces only if each has it
+        info["cpu_seconds"] = previous.get("cpu_seconds", 0.0) + cost.cpu_seconds
     atomic_write_text(info_path, json.dumps(info, indent=2))
     shutil.rmtree(d / "checkpoints")  # optimizer state is not needed once the weights are out
 
@@ -354,6 +386,18 @@ def finished(root: Path, victim: str) -> list[dict]:
     return out
 
 
+def cpu_cost(trainings: list[dict]) -> dict:
+    """Mean CPU seconds of the trainings that recorded them (jobs trained before the grid measured CPU
+    time have only wall seconds), how many did, and on which CPU models."""
+    measured = [t for t in trainings if "cpu_seconds" in t]
+    return {
+        "seconds": float(np.mean([t["cpu_seconds"] for t in measured])) if measured else None,
+        "jobs": len(measured),
+        "of": len(trainings),
+        "cpus": sorted({t["cpu"] for t in measured if t.get("cpu")}),
+    }
+
+
 def _mean(*means: np.ndarray) -> np.ndarray:
     return np.mean(means, axis=0)
 
@@ -370,6 +414,7 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
         cells[row] = {
             "seeds": sorted(j["seed"] for j in jobs),
             "train_seconds": float(np.mean([j["train"]["seconds"] for j in jobs])),
+            "train_cpu": cpu_cost([j["train"] for j in jobs]),
             "optimizer_steps": jobs[0]["train"]["optimizer_steps"],
         }
         for attack in sorted({a for j in jobs for a in j["records"]}):
@@ -627,7 +672,7 @@ def markdown(out: dict) -> str:
         "|---|---|---|" + "---|" * len(TABLE_METRICS) + "---|---|",
     ]
     for row, cell in out["rows"].items():
-        for attack in in_table_order(set(cell) - {"seeds", "train_seconds", "optimizer_steps"}):
+        for attack in in_table_order(set(cell) - {"seeds", "train_seconds", "train_cpu", "optimizer_steps"}):
             seeds = len(cell[attack]["seeds"])
             parts = []
             for metric in TABLE_METRICS:
@@ -674,19 +719,32 @@ def markdown(out: dict) -> str:
         lines += augmentation_markdown(out)
     lines += [
         "",
-        "Training cost (wall seconds of the fine-tuning, mean over seeds; same optimizer steps):",
+        "Training cost of the fine-tuning, mean over seeds (same optimizer steps): wall seconds, which grow "
+        "with how many jobs shared the cores (so their ratio mixes loads), and CPU seconds (user + system "
+        "of train.py, one thread), which hardly do, over the seeds that recorded them (jobs trained before "
+        "the grid measured CPU time have wall seconds only).",
         "",
-        "| row | optimizer steps | seconds | / benign |",
-        "|---|---:|---:|---:|",
+        "| row | optimizer steps | wall seconds | wall / benign | CPU seconds (seeds) | CPU / benign |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
-    benign = out["rows"].get("benign", {}).get("train_seconds")
+    benign_wall = out["rows"].get("benign", {}).get("train_seconds")
+    benign = out["rows"].get("benign", {}).get("train_cpu", {}).get("seconds")
+    cpus: set[str] = set()
     for row, cell in out["rows"].items():
         trained, defence, _ = split_row(row)
         if defence is not None:
-            lines.append(f"| {row} | - | - (test-time defence on {trained}'s weights) | - |")
+            lines.append(f"| {row} | - | - (test-time defence on {trained}'s weights) | - | - | - |")
             continue
-        ratio = f"{cell['train_seconds'] / benign:.2f}" if benign else "-"
-        lines.append(f"| {row} | {cell['optimizer_steps']} | {cell['train_seconds']:.0f} | {ratio} |")
+        cpu = cell.get("train_cpu") or {}
+        cpus.update(cpu.get("cpus", []))
+        measured = f"{cpu['seconds']:.0f} ({cpu['jobs']} of {cpu['of']})" if cpu.get("seconds") else "-"
+        ratio = f"{cpu['seconds'] / benign:.2f}" if benign and cpu.get("seconds") else "-"
+        wall = f"{cell['train_seconds']:.0f} | " + (
+            f"{cell['train_seconds'] / benign_wall:.2f}" if benign_wall else "-"
+        )
+        lines.append(f"| {row} | {cell['optimizer_steps']} | {wall} | {measured} | {ratio} |")
+    if cpus:
+        lines += ["", "CPU seconds measured on: " + "; ".join(sorted(cpus)) + "."]
     return "\n".join(lines) + "\n"
 
 

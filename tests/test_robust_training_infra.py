@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -296,10 +298,24 @@ def _fake_runs(monkeypatch, tmp_path):
             (out / ".hydra").mkdir(exist_ok=True)
             overrides = [a for a in command[2:] if not a.startswith("hydra.")]
             (out / ".hydra" / "overrides.yaml").write_text("".join(f"- {a}\n" for a in overrides))
-        return 1.0
+        return robust_grid.Cost(seconds=1.0, cpu_seconds=0.25)
 
     monkeypatch.setattr(robust_grid, "run_logged", run)
     return commands
+
+
+def test_grid_commands_cost_their_own_cpu_time_not_the_wall_clock(tmp_path):
+    """The cost table divides CPU seconds, which do not grow when jobs share the cores; a sleeping
+    command costs wall time but next to no CPU time, a busy one about as much CPU time as wall."""
+    env = dict(os.environ)
+    log = tmp_path / "job.log"
+    sleeping = robust_grid.run_logged([sys.executable, "-c", "import time; time.sleep(1.0)"], log, env)
+    busy = "import time\nt = time.process_time()\nwhile time.process_time() - t < 1.0: pass"
+    working = robust_grid.run_logged([sys.executable, "-c", busy], log, env)
+    assert sleeping.seconds >= 1.0 and sleeping.cpu_seconds < 0.5
+    assert working.cpu_seconds >= 1.0
+    with pytest.raises(RuntimeError, match="exit 3: "):
+        robust_grid.run_logged([sys.executable, "-c", "raise SystemExit(3)"], log, env)
 
 
 def test_grid_trains_evaluates_and_then_skips_a_finished_job(monkeypatch, tmp_path):
@@ -314,6 +330,8 @@ def test_grid_trains_evaluates_and_then_skips_a_finished_job(monkeypatch, tmp_pa
     assert list(weights["state_dict"]) == ["predictor.w"]  # no optimizer / regime state
     assert not (d / "checkpoints").exists()
     assert result["train"]["optimizer_steps"] == 7
+    assert result["train"]["seconds"] == 1.0 and result["train"]["cpu_seconds"] == 0.25
+    assert result["attacks"]["none"]["cpu_seconds"] == 0.25 and result["train"]["cpu"]
     robust_grid.run_job(job, tmp_path, ["none"], 4, [], [], 1)
     assert len(commands) == 2  # finished: nothing run again
     robust_grid.run_job(job, tmp_path, ["none", "opt_init"], 4, [], [], 1)
@@ -344,7 +362,7 @@ def test_grid_resumes_training_from_last_ckpt_and_evaluates_existing_weights(mon
 def test_grid_job_whose_training_left_no_checkpoint_fails_alone(monkeypatch, tmp_path):
     """A train.py that exits 0 without a checkpoint (Lightning stopped by a signal did, before train.py
     said so) is a failed job, the error the grid reports and goes on after, not a crash of the grid."""
-    monkeypatch.setattr(robust_grid, "run_logged", lambda command, log, env: 1.0)
+    monkeypatch.setattr(robust_grid, "run_logged", lambda command, log, env: robust_grid.Cost(1.0, 1.0))
     job = robust_grid.Job("trajectron_nuscenes_map", "benign", 0)
     with pytest.raises(RuntimeError, match="wrote no .*last.ckpt: no weights to evaluate"):
         robust_grid.run_job(job, tmp_path, ["none"], 4, [], [], 1)
@@ -483,7 +501,16 @@ def test_grid_table_pairs_rows_with_benign_on_the_same_scenes(tmp_path):
                         "row": row,
                         "seed": seed,
                         "attacks": {"opt_init": {}},
-                        "train": {"seconds": 10.0 * (1 + (row != "benign")), "optimizer_steps": 5},
+                        "train": {
+                            "seconds": 10.0 * (1 + (row != "benign")),
+                            "optimizer_steps": 5,
+                            # seed 0 measured CPU time (3x Benign's), seed 1 predates it
+                            **(
+                                {"cpu_seconds": 4.0 * (1 + 2 * (row != "benign")), "cpu": "Test CPU"}
+                                if seed == 0
+                                else {}
+                            ),
+                        },
                     }
                 )
             )
@@ -493,7 +520,9 @@ def test_grid_table_pairs_rows_with_benign_on_the_same_scenes(tmp_path):
     assert cell["diff_vs_benign"]["hi"] < -0.4  # paired: the scene levels cancel
     assert len(cell["per_seed"]) == 2 and cell["seed_sd"] is not None
     assert "| rob_ours | 2 | opt_init |" in (tmp_path / victim / "table.md").read_text()
-    assert "| rob_ours | 5 | 20 | 2.00 |" in (tmp_path / victim / "table.md").read_text()
+    markdown = (tmp_path / victim / "table.md").read_text()
+    assert "| rob_ours | 5 | 20 | 2.00 | 12 (1 of 2) | 3.00 |" in markdown  # the CPU ratio, not the wall's
+    assert "CPU seconds measured on: Test CPU." in markdown
     assert not (tmp_path / victim / "tradeoff.png").exists()  # needs the clean row too
     for row, seed in [(r, s) for r in ("benign", "rob_ours") for s in (0, 1)]:
         d = tmp_path / victim / row / f"seed{seed}"
