@@ -825,7 +825,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         if time.monotonic() - start > args.hours * 3600:
             print(f"[skip] {job.name}: past --hours {args.hours}", flush=True)
             return
-        print(f"[start] {job.name}", flush=True)
+        print(f"[start] {job.name} at {time.strftime('%H:%M')}", flush=True)
+        job_start = time.monotonic()
         try:
             run_job(
                 job, args.root, args.attacks, args.stride, args.train_override, args.eval_override, 1, strides
@@ -835,7 +836,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             failed.append(job.name)
             return
         table(args.root, args.victim)
-        print(f"[done] {job.name} ({(time.monotonic() - start) / 60:.1f} min)", flush=True)
+        took, total = (time.monotonic() - job_start) / 60, (time.monotonic() - start) / 60
+        print(f"[done] {job.name} in {took:.1f} min (the grid has run {total:.1f} min)", flush=True)
 
     with ThreadPoolExecutor(max_workers=max(args.workers, 1)) as pool:
         list(pool.map(work, jobs))

@@ -388,6 +388,26 @@ def test_grid_job_with_a_damaged_result_file_fails_alone_and_the_grid_exits_1(mo
     assert [job["row"] for job in robust_grid.finished(tmp_path, victim)] == ["rob_ours"]
 
 
+def test_grid_reports_each_jobs_own_duration_not_the_time_since_the_grid_started(
+    monkeypatch, tmp_path, capsys
+):
+    clock = [1000.0]
+
+    def three_minute_job(*args, **kwargs):
+        clock[0] += 180.0
+
+    monkeypatch.setattr(robust_grid.time, "monotonic", lambda: clock[0])
+    monkeypatch.setattr(robust_grid, "run_job", three_minute_job)
+    monkeypatch.setattr(robust_grid, "table", lambda root, victim: {})
+    argv = ["--victim", "trajectron_nuscenes_map", "--root", str(tmp_path), "--jobs", "benign:0,1"]
+    robust_grid.main([*argv, "--attacks", "none", "--workers", "1"])
+    done = [line for line in capsys.readouterr().out.splitlines() if line.startswith("[done]")]
+    assert done == [
+        "[done] trajectron_nuscenes_map/benign/seed0 in 3.0 min (the grid has run 3.0 min)",
+        "[done] trajectron_nuscenes_map/benign/seed1 in 3.0 min (the grid has run 6.0 min)",
+    ]
+
+
 def test_grid_enters_a_finished_evaluation_it_has_no_result_of_instead_of_rerunning_it(monkeypatch, tmp_path):
     commands = _fake_runs(monkeypatch, tmp_path)
     job = robust_grid.Job("trajectron_nuscenes_map", "benign", 0)
