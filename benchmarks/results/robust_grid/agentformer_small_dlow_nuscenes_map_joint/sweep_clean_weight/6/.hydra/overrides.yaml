@@ -1,0 +1,8 @@
+- regime.clean_weight=0.2060193864509684
+- victim=agentformer_small_dlow_nuscenes_map_joint
+- experiment=rob_ours_fast
+- hparams_search=optuna_clean_weight
+- data.max_train_records=960
+- regime.val_batches=4
+- logger=none
+- callbacks.progress_bar=null
