@@ -251,6 +251,12 @@ def run_job(
     trained = job.trained.dir(root)
     weights = trained / "weights.ckpt"
     if not weights.is_file():
+        if result is not None and result["attacks"] and job.trained == job:
+            raise RuntimeError(
+                f"{job.name} has results under {sorted(result['attacks'])} but its weights are gone "
+                f"({weights}; weights are not committed): training again would put two trainings in one "
+                f"row. Restore weights.ckpt, or delete {d} to run the whole job again"
+            )
         if job.trained != job:
             raise RuntimeError(
                 f"{job.name} evaluates the weights of {job.trained.name}, which has none yet "

@@ -359,6 +359,18 @@ def test_grid_resumes_training_from_last_ckpt_and_evaluates_existing_weights(mon
     assert [c[1] for c in commands[2:]] == ["eval.py"]  # trained already: only evaluated
 
 
+def test_grid_refuses_to_retrain_a_job_whose_results_outlived_its_weights(monkeypatch, tmp_path):
+    """Weights are not committed: on a fresh clone, asking an evaluated job for one more attack must not
+    train it again and score the new attack on other weights than the row's earlier attacks."""
+    commands = _fake_runs(monkeypatch, tmp_path)
+    job = robust_grid.Job("trajectron_nuscenes_map", "benign", 0)
+    robust_grid.run_job(job, tmp_path, ["none"], 4, [], [], 1)
+    (job.dir(tmp_path) / "weights.ckpt").unlink()
+    with pytest.raises(RuntimeError, match=r"results under \['none'\] but its weights are gone"):
+        robust_grid.run_job(job, tmp_path, ["none", "opt_init"], 4, [], [], 1)
+    assert [c[1] for c in commands] == ["train.py", "eval.py"]  # nothing trained again
+
+
 def test_grid_job_whose_training_left_no_checkpoint_fails_alone(monkeypatch, tmp_path):
     """A train.py that exits 0 without a checkpoint (Lightning stopped by a signal did, before train.py
     said so) is a failed job, the error the grid reports and goes on after, not a crash of the grid."""
