@@ -734,7 +734,7 @@ def markdown(out: dict) -> str:
         "|---|---:|---:|---:|---:|---:|",
     ]
     benign_wall = out["rows"].get("benign", {}).get("train_seconds")
-    benign = out["rows"].get("benign", {}).get("train_cpu", {}).get("seconds")
+    benign_cpu = out["rows"].get("benign", {}).get("train_cpu", {}).get("seconds")
     cpus: set[str] = set()
     for row, cell in out["rows"].items():
         trained, defence, _ = split_row(row)
@@ -744,7 +744,7 @@ def markdown(out: dict) -> str:
         cpu = cell.get("train_cpu") or {}
         cpus.update(cpu.get("cpus", []))
         measured = f"{cpu['seconds']:.0f} ({cpu['jobs']} of {cpu['of']})" if cpu.get("seconds") else "-"
-        ratio = f"{cpu['seconds'] / benign:.2f}" if benign and cpu.get("seconds") else "-"
+        ratio = f"{cpu['seconds'] / benign_cpu:.2f}" if benign_cpu and cpu.get("seconds") else "-"
         wall = f"{cell['train_seconds']:.0f} | " + (
             f"{cell['train_seconds'] / benign_wall:.2f}" if benign_wall else "-"
         )

@@ -21,19 +21,18 @@ log = logging.getLogger(__name__)
 
 class LogProgress(L.Callback):
     """Log the epoch's batch count, elapsed time, an ETA and the last train/loss every `interval_s`
-    seconds and at each epoch's end. With `only_without_terminal` (the default) it stays quiet when
-    stderr is a terminal, where the progress bar already shows this."""
+    seconds and at each epoch's end. It stays quiet when stderr is a terminal, where the progress bar
+    already shows this."""
 
-    def __init__(self, interval_s: float = 300.0, only_without_terminal: bool = True) -> None:
+    def __init__(self, interval_s: float = 300.0) -> None:
         if interval_s < 0:
             raise ValueError(f"callbacks.log_progress.interval_s must be >= 0, got {interval_s}")
         self.interval_s = interval_s
-        self.only_without_terminal = only_without_terminal
         self._epoch_start = self._last_log = 0.0
 
     @property
     def active(self) -> bool:
-        return not (self.only_without_terminal and sys.stderr.isatty())
+        return not sys.stderr.isatty()
 
     def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._epoch_start = self._last_log = time.monotonic()
