@@ -4,8 +4,10 @@
 
 Reads every trial's `.hydra/overrides.yaml` and `metrics.json` (so it also works on a sweep that was
 stopped before `sweep_summary.json` was written) and plots, per trial, the objective
-(`--metric`, default `val/selection_minADE_5`), the clean `val/minADE_5` and the worst attacked
-`val_adv/<attack>/minADE_5`, in trial order numbered, the best trial ringed. Prints the trials as JSON.
+(`--metric`, default `val/selection_minADE_5`), the clean `val/minADE_5` (the whole val split), the clean
+`val_adv/clean/minADE_5` of the attacked batches (the robust criterion's clean term, where the trials
+logged it) and the worst attacked `val_adv/<attack>/minADE_5`, in trial order numbered, the best trial
+ringed. Prints the trials as JSON.
 """
 
 from __future__ import annotations
@@ -15,6 +17,9 @@ import json
 from pathlib import Path
 
 from benchmarks.report import emit_json
+
+# the clean metrics of the attacked validation batches (trainers.module), not an attack
+ATTACKED_CLEAN = "val_adv/clean/minADE_5"
 
 
 def trials(sweep: Path, param: str, metric: str) -> list[dict]:
@@ -30,13 +35,18 @@ def trials(sweep: Path, param: str, metric: str) -> list[dict]:
         if param not in values:
             raise SystemExit(f"--param {param}: trial {job.name} does not sweep it ({sorted(values)})")
         m = json.loads(metrics.read_text())
-        attacked = [v for k, v in m.items() if k.startswith("val_adv/") and k.endswith("/minADE_5")]
+        attacked = [
+            v
+            for k, v in m.items()
+            if k.startswith("val_adv/") and k.endswith("/minADE_5") and k != ATTACKED_CLEAN
+        ]
         rows.append(
             {
                 "job": job.name,
                 param: float(values[param]),
                 metric: m.get(metric),
                 "val/minADE_5": m.get("val/minADE_5"),
+                ATTACKED_CLEAN: m.get(ATTACKED_CLEAN),
                 "worst_attacked_minADE_5": max(attacked) if attacked else None,
             }
         )
@@ -51,7 +61,14 @@ def plot(rows: list[dict], param: str, metric: str, out: Path, title: str) -> Pa
 
     fig, ax = plt.subplots(figsize=(6, 4))
     x = [r[param] for r in rows]
-    for key, style in ((metric, "o"), ("val/minADE_5", "s"), ("worst_attacked_minADE_5", "^")):
+    for key, style in (
+        (metric, "o"),
+        ("val/minADE_5", "s"),
+        (ATTACKED_CLEAN, "x"),
+        ("worst_attacked_minADE_5", "^"),
+    ):
+        if all(r[key] is None for r in rows):
+            continue
         ax.plot(x, [r[key] for r in rows], style, label=key, alpha=0.8)
     for i, r in enumerate(rows):
         ax.annotate(str(i), (r[param], r[metric]), fontsize=7, xytext=(3, 3), textcoords="offset points")

@@ -20,6 +20,7 @@ from models.lstm import LSTMPredictor
 from tests.factories import make_batch
 from tests.helpers import compose_config
 from train import build_module, train
+from trainers.metrics import TrajectoryMetrics
 from trainers.module import TrajectoryModule
 from trainers.regimes import Adversarial, Augment, Benign, build_regime, derive_seed, stats_path
 
@@ -509,11 +510,37 @@ def test_robust_runs_select_checkpoints_by_the_robust_criterion(tmp_path):
     assert cfg.callbacks.model_checkpoint.monitor == "val/selection_minADE_5" == cfg.optimized_metric
     metrics, objects = train(cfg)
     worst = max(metrics["val_adv/advdo_opt_init/minADE_5"], metrics["val_adv/search/minADE_5"])
-    assert metrics["val/robust_minADE_5"] == pytest.approx((metrics["val/minADE_5"] + worst) / 2, rel=1e-5)
+    clean = metrics["val_adv/clean/minADE_5"]  # every val batch is attacked here: the whole split
+    assert clean == pytest.approx(metrics["val/minADE_5"], rel=1e-6)
+    assert metrics["val/robust_minADE_5"] == pytest.approx((clean + worst) / 2, rel=1e-5)
     assert metrics["val/selection_minADE_5"] == metrics["val/robust_minADE_5"]
     ckpt = objects["trainer"].checkpoint_callback
     assert "epoch_000" in ckpt.best_model_path
     assert metrics["val/selection_minADE_5"] == pytest.approx(float(ckpt.best_model_score), rel=1e-5)
+
+
+def test_robust_criterion_takes_its_clean_term_from_the_attacked_batches_only(tmp_path):
+    """With regime.val_batches smaller than the val split, the attacked term covers the first batches
+    only; its clean term must be the clean error of those same batches, not of the whole split (which
+    once let the criterion fall below the clean error when the first batches were the easy ones)."""
+    overrides = [*TINY, *CHEAP, "data.num_val=16", "data.eval_batch_size=8", "regime.val_batches=1"]
+    cfg = compose_config("train", [*overrides, "regime.val_attacks=[search]"], output_dir=tmp_path)
+    metrics, objects = train(cfg)
+    module, datamodule = objects["module"], objects["datamodule"]
+    first = next(iter(datamodule.val_dataloader()))
+    alone = TrajectoryMetrics(5)
+    module.eval()
+    module._evaluate(first, 0, alone)  # the same seeded draws as validation's batch 0
+    clean = metrics["val_adv/clean/minADE_5"]
+    assert clean == pytest.approx(float(alone.compute()["minADE_5"]), rel=1e-5)
+    assert abs(clean - metrics["val/minADE_5"]) > 1e-4  # two batches differ: the terms are not the same
+    expected = (clean + metrics["val_adv/search/minADE_5"]) / 2
+    assert metrics["val/robust_minADE_5"] == pytest.approx(expected, rel=1e-5)
+
+
+def test_an_attack_named_clean_is_refused():
+    with pytest.raises(ValueError, match="'clean' is taken"):
+        Benign(val_attacks={"clean": AdvDO()})
 
 
 # --- regimes beyond the paper ---------------------------------------------------------------------------

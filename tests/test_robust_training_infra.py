@@ -611,6 +611,7 @@ def test_sweep_plot_reads_every_finished_trial_and_finds_the_best(tmp_path):
                     "val/minADE_5": 3.0,
                     "val_adv/a/minADE_5": 2 * objective - 3.0,
                     "val_adv/b/minADE_5": 3.1,
+                    "val_adv/clean/minADE_5": 4.5,  # the clean term of the attacked batches, not an attack
                 }
             )
         )
@@ -618,6 +619,8 @@ def test_sweep_plot_reads_every_finished_trial_and_finds_the_best(tmp_path):
     rows = sweep_plot.trials(tmp_path, "regime.clean_weight", "val/selection_minADE_5")
     assert [r["regime.clean_weight"] for r in rows] == [0.1, 0.5, 0.7]
     assert rows[0]["worst_attacked_minADE_5"] == pytest.approx(3.8)
+    assert rows[1]["worst_attacked_minADE_5"] == pytest.approx(3.4)
+    assert rows[0]["val_adv/clean/minADE_5"] == 4.5
     out = sweep_plot.plot(rows, "regime.clean_weight", "val/selection_minADE_5", tmp_path / "s.png", "t")
     assert out.stat().st_size > 1000
 

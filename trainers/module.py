@@ -5,9 +5,10 @@ adversarial training, directional augmentation); its random numbers come from a 
 (regime seed, epoch, batch index, rank) under `isolate_rng`, so the data order never depends on what a
 training step does. Validation and test draw K samples and update `TrajectoryMetrics` (logged as
 `val/minADE_5`, `test/minFDE_5`, ...), and the same again on the batch attacked by each of the regime's
-validation attacks (`val_adv/<attack>/minADE_5`, `test_adv/<attack>/...`, with the attack's diagnostics:
-share of scenes attacked, objective before/after, deviation, and the share of adversarial histories
-whose data-rate controls leave the physical bounds next to that share for the clean histories).
+validation attacks (`val_adv/<attack>/minADE_5`, `test_adv/<attack>/...`, with the clean metrics of those
+batches as `val_adv/clean/...` and the attack's diagnostics: share of scenes attacked, objective
+before/after, deviation, and the share of adversarial histories whose data-rate controls leave the
+physical bounds next to that share for the clean histories).
 Figures of a few validation scenes, clean and attacked, go to TensorBoard every validation epoch. The
 model's constructor config is stored in the checkpoint's hyperparameters so `load_predictor` can rebuild
 it without the original run directory.
@@ -44,6 +45,8 @@ from trainers.plotting import plot_scenes
 from trainers.regimes import EVAL, EVAL_CLEAN, NOISE, ROTATE, Benign, Regime, derive_seed
 
 STAGES = ("val", "test")
+# the name under which the clean metrics of the attacked batches are logged: val_adv/clean/minADE_5, ...
+CLEAN = "clean"
 # per-scene attack diagnostics averaged over the attacked scenes ("attacked": over all scenes)
 DIAGNOSTICS = (
     "attacked",
@@ -88,6 +91,9 @@ class TrajectoryModule(L.LightningModule):
         self.adv_metrics = nn.ModuleDict(
             {s: nn.ModuleDict({a: TrajectoryMetrics(num_samples) for a in attacks}) for s in STAGES}
         )
+        # the clean metrics again on the attacked batches only (val_adv/clean/...): the robust criterion's
+        # clean term, on the same records as its attacked term
+        self.attacked_clean_metrics = nn.ModuleDict({s: TrajectoryMetrics(num_samples) for s in STAGES})
         self.adv_diagnostics = nn.ModuleDict(
             {
                 s: nn.ModuleDict({a: nn.ModuleDict({d: MeanMetric() for d in DIAGNOSTICS}) for a in attacks})
@@ -134,6 +140,7 @@ class TrajectoryModule(L.LightningModule):
         """Attack the batch with every validation attack and score the predictions on the result."""
         if not self.regime.attacks_val_batch(batch_idx):
             return
+        self.attacked_clean_metrics[stage].update(samples, batch)
         for name, attack in self.regime.val_attacks.items():
             with isolate_rng():
                 result = attack(self.predictor, batch)
@@ -156,9 +163,15 @@ class TrajectoryModule(L.LightningModule):
         meters["violation_rate"].update(adv.to(attacked.dtype), attacked)
         meters["violation_rate_clean"].update(clean.to(attacked.dtype), attacked)
 
-    def _log_attacks(self, stage: str) -> dict[str, Tensor]:
-        """Log and return the attacked metrics {attack: {metric: value}} of this epoch."""
-        attacked = {}
+    def _log_attacks(self, stage: str) -> tuple[dict[str, Tensor], dict[str, Tensor] | None]:
+        """Log and return the attacked metrics {attack: {metric: value}} of this epoch and the clean
+        metrics on the same batches (None when no batch was attacked)."""
+        attacked, clean = {}, None
+        clean_metrics = self.attacked_clean_metrics[stage]
+        if clean_metrics.update_called:
+            clean = clean_metrics.compute()
+            self.log_dict({f"{stage}_adv/{CLEAN}/{k}": v for k, v in clean.items()})
+        clean_metrics.reset()
         for name in self.regime.val_attacks:
             metrics = self.adv_metrics[stage][name]
             if metrics.update_called:
@@ -169,7 +182,7 @@ class TrajectoryModule(L.LightningModule):
                 if meter.update_called:
                     self.log(f"{stage}_adv/{name}/{key}", meter.compute())
                 meter.reset()
-        return attacked
+        return attacked, clean
 
     def validation_step(self, batch: SceneBatch, batch_idx: int) -> None:
         samples = self._evaluate(batch, batch_idx, self.val_metrics)
@@ -181,11 +194,11 @@ class TrajectoryModule(L.LightningModule):
         values = self.val_metrics.compute()
         self.log_dict({f"val/{k}": v for k, v in values.items()}, prog_bar=True, sync_dist=False)
         self.val_metrics.reset()
-        attacked = self._log_attacks("val")
+        attacked, clean = self._log_attacks("val")
         ade = f"minADE_{self.num_samples}"
         selection = values[ade]
-        if attacked:  # the robust criterion: (clean + worst attacked) / 2
-            robust = (values[ade] + torch.stack([m[ade] for m in attacked.values()]).amax()) / 2
+        if attacked:  # the robust criterion: (clean + worst attacked) / 2, both on the attacked batches
+            robust = (clean[ade] + torch.stack([m[ade] for m in attacked.values()]).amax()) / 2
             self.log(f"val/robust_{ade}", robust)
             selection = robust if self.regime.selection == "robust" else selection
         self.log(f"val/selection_{ade}", selection)

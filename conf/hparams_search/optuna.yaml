@@ -2,8 +2,8 @@
 # Optuna sweep of Rob-ours (regime=adversarial with an AdvDO attack, the default run):
 #   python train.py -m hparams_search=optuna [experiment=rob_ours] [hydra.sweeper.n_trials=20]
 # The objective is optimized_metric at the trial's selected checkpoint: val/selection_minADE_K, for the
-# adversarial regime (regime.selection=robust) (clean + worst attacked val minADE_K) / 2, the attacks
-# being regime.val_attacks with regime.val_attack_steps steps. Other regimes have their own options (optuna_search, optuna_augment, optuna_benign); a mismatch is refused before any trial.
+# adversarial regime (regime.selection=robust) (clean + worst attacked val minADE_K) / 2 over the first
+# regime.val_batches batches, the attacks being regime.val_attacks with regime.val_attack_steps steps. Other regimes have their own options (optuna_search, optuna_augment, optuna_benign); a mismatch is refused before any trial.
 defaults:
   - optuna_base
 

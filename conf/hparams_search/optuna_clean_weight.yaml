@@ -4,7 +4,8 @@
 # val, the evaluation split):
 #   python train.py -m victim=trajectron_nuscenes_map experiment=rob_ours_fast \
 #     hparams_search=optuna_clean_weight data.max_train_records=1600
-# The objective is val/selection_minADE_5 on train:tune: (clean + the worst of the validation attacks) / 2.
+# The objective is val/selection_minADE_5 on train:tune: (clean + the worst of the validation attacks) / 2,
+# both over the first regime.val_batches batches.
 defaults:
   - optuna_base
 

@@ -33,5 +33,6 @@ val_attacks: [advdo_opt_init, search]
 val_attack_steps: 5
 val_batches: 8
 # checkpoint selection (callbacks.model_checkpoint monitors val/selection_minADE_K): robust = (clean + the
-# worst attacked val minADE_K) / 2, val/robust_minADE_K; clean = val/minADE_K (biased against robustness)
+# worst attacked val minADE_K) / 2 on the attacked batches, val/robust_minADE_K; clean = val/minADE_K
+# (biased against robustness)
 selection: robust
