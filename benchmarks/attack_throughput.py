@@ -14,12 +14,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 
 import torch
 
 from advdo.advdo import AdvDO
+from benchmarks.report import cpu_model
 from models.lstm import LSTMPredictor
 from tests.factories import make_batch
 
@@ -62,7 +62,7 @@ def main() -> None:
         "single_scenes_per_s": args.scenes / t_single,
         "speedup": t_single / t_batched,
         "torch": torch.__version__,
-        "machine": platform.processor() or platform.machine(),
+        "machine": cpu_model(),
     }
     with open(args.out, "w") as f:
         json.dump(result, f, indent=2)

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 
 import torch
 
+from benchmarks.report import cpu_model
 from models.agentformer import AgentFormer
 from tests.factories import make_batch
 
@@ -62,9 +62,7 @@ def main() -> None:
         "agents_per_scene_max": batch.num_agents,
         "samples": args.samples,
         "fut_len": args.fut_len,
-        "device": args.device
-        if args.device != "cpu"
-        else f"cpu ({platform.processor() or platform.machine()})",
+        "device": args.device if args.device != "cpu" else f"cpu ({cpu_model()})",
         "torch_threads": torch.get_num_threads(),
         "repeats": args.repeats,
     }

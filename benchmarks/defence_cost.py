@@ -14,7 +14,6 @@ times the scenes).
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,7 +21,7 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-from benchmarks.report import emit_json
+from benchmarks.report import cpu_model, emit_json
 from models.checkpoint import instantiate_predictor
 from models.conformance import conformance_batch
 from models.defence import RandomizedSmoothing, TrajectorySmoothing
@@ -78,7 +77,7 @@ def main() -> None:
         "sigma": args.sigma,
         "repeats": args.repeats,
         "threads": torch.get_num_threads(),
-        "machine": platform.processor() or platform.machine(),
+        "machine": cpu_model(),
         "torch": torch.__version__,
     }
     for name, s in seconds.items():

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -46,6 +45,7 @@ import torch
 from omegaconf import OmegaConf
 
 from advdo.atomic import atomic_path, atomic_write_text
+from benchmarks.report import cpu_model
 from models.checkpoint import last_checkpoint, load_checkpoint
 from trainers import bootstrap
 from trainers.bootstrap import percent_ci
@@ -195,17 +195,6 @@ def run_logged(command: list[str], log: Path, env: dict[str, str]) -> Cost:
     if proc.returncode != 0:
         raise RuntimeError(f"exit {proc.returncode}: {' '.join(command)} (log: {log})")
     return Cost(time.perf_counter() - start, usage.ru_utime + usage.ru_stime)
-
-
-def cpu_model() -> str:
-    """The CPU's model name (Linux), or the platform's processor string."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def extract_weights(ckpt_path: Path, out: Path) -> None:

@@ -45,7 +45,6 @@ in chunks of --precompute-chunk scenes (what a per-epoch precompute would cost, 
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -56,7 +55,7 @@ from hydra import compose, initialize_config_dir
 from torch.utils.data import DataLoader
 
 from advdo.scenes import attack_mode
-from benchmarks.report import emit_json
+from benchmarks.report import cpu_model, emit_json
 from data.datamodule import datamodule_from_config
 from train import build_module
 from trainers.regimes import AUGMENT, build_regime, derive_seed, with_steps
@@ -251,7 +250,7 @@ def main() -> None:
         "epoch_repeats": args.repeats,
         "attack": "advdo_opt_init",
         "attack_steps": k,
-        "device": f"cpu ({platform.machine()})",
+        "device": f"cpu ({cpu_model()})",
         "torch_threads": torch.get_num_threads(),
         "benign_epoch_s": seconds["benign"],
         "adversarial_epoch_s": seconds["adversarial"],

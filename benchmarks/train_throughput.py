@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import platform
 import time
 from collections.abc import Callable
 
@@ -27,6 +26,7 @@ import torch
 from torch import Tensor, nn
 
 from benchmarks.decode_cache import PRESETS
+from benchmarks.report import cpu_model
 from data.batch import SceneBatch
 from models.agentformer import AgentFormer
 from models.trajectron import Trajectron
@@ -47,7 +47,7 @@ def one_scene(batch: SceneBatch, b: int) -> SceneBatch:
 def device_name(device: str) -> str:
     if device.startswith("cuda"):
         return torch.cuda.get_device_name(device)
-    return f"cpu ({platform.machine()}, {torch.get_num_threads()} threads)"
+    return f"cpu ({cpu_model()}, {torch.get_num_threads()} threads)"
 
 
 def batching(args: argparse.Namespace) -> dict:

@@ -24,13 +24,12 @@ same runs on the default config (the LSTM on the generator, untrained).
 from __future__ import annotations
 
 import argparse
-import platform
 from pathlib import Path
 
 import lightning as L
 import torch
 
-from benchmarks.report import emit_json
+from benchmarks.report import cpu_model, emit_json
 from benchmarks.robust_training import CONF, config
 from data.datamodule import datamodule_from_config
 from train import build_module, init_weights
@@ -220,7 +219,7 @@ def main(argv: list[str] | None = None) -> dict:
         "runs": runs,
         "fit": fit,
         "torch": torch.__version__,
-        "machine": platform.machine(),
+        "machine": cpu_model(),
         "threads": torch.get_num_threads(),
     }
     emit_json(result, args.out)

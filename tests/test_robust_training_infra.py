@@ -646,3 +646,21 @@ def test_grid_augmentation_table_compares_each_augmented_row_with_the_row_it_aug
     text = (tmp_path / victim / "table.md").read_text()
     assert "| rob_ours_aug | rob_ours_tuned | 1 vs 1 | -20.0 % [-20.0, -20.0] (-20.0 % [" in text
     assert "| paper (AgentFormer, full size, clean) | benign | - | -7.7 % (-6.3 %) |" in text
+
+
+def test_cpu_model_names_the_machine_where_cpuinfo_is_missing(monkeypatch):
+    """Benchmarks record the CPU beside their ratios; without /proc/cpuinfo (macOS) and with an empty
+    platform.processor() (common on Linux) the name falls back to the machine string, never ''."""
+    import platform
+
+    from benchmarks import report
+
+    monkeypatch.setattr(report.Path, "read_text", lambda self, *a, **k: (_ for _ in ()).throw(OSError()))
+    monkeypatch.setattr(platform, "processor", lambda: "")
+    monkeypatch.setattr(platform, "machine", lambda: "arm64")
+    assert report.cpu_model() == "arm64"
+    monkeypatch.undo()
+    cpuinfo = Path("/proc/cpuinfo")
+    if cpuinfo.is_file() and "model name" in cpuinfo.read_text():
+        expected = next(ln for ln in cpuinfo.read_text().splitlines() if ln.startswith("model name"))
+        assert report.cpu_model() == expected.split(":", 1)[1].strip()
