@@ -281,7 +281,6 @@ def run_job(
             f"hydra.run.dir={out}",
             "eval.records=true",
             "eval.figures=0",
-            "eval.progress=false",
             "logger=none",
             *eval_extra,
         ]

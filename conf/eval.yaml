@@ -31,7 +31,10 @@ eval:
   # PNG figures per attack (also in TensorBoard), scenes per figure
   figures: 3
   figure_scenes: 4
+  # a progress bar on a terminal; otherwise (nohup, a scheduler, a log file) a log line every
+  # progress_interval_s seconds: batch i/N, elapsed, ~minutes left
   progress: true
+  progress_interval_s: 300
   # records.json: one row per attacked scene (scene, frame, agents, metric sums) for intervals by a
   # bootstrap over scenes (trainers.bootstrap; benchmarks.robust_grid)
   records: false

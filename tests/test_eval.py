@@ -370,3 +370,22 @@ def test_scored_predictions_never_reuse_an_attacks_draws():
     scored.clear()
     evaluate_attacks(predictor, [batch], {"seen0": SeenDraws(0)}, 5, progress=False, seed=0)
     assert all(torch.equal(a, b) for a, b in zip(first, scored, strict=True))
+
+
+def test_evaluation_logs_its_progress_when_the_output_is_not_a_terminal(caplog):
+    """A 70-minute adaptive evaluation under nohup or the grid (job.log) must say where it is: without
+    a terminal (pytest captures stderr) progress=True logs batch i/N lines with the time left, the last
+    batch always, instead of drawing a bar nobody sees."""
+    batch = make_batch(2, 3, with_maps=False, seed=3)
+    batches = [batch, batch, batch, batch]
+    with caplog.at_level("INFO", logger="trainers.progress"):
+        evaluate_attacks(ConstantVelocity(), batches, {"none": NoAttack()}, 5, progress_interval_s=0)
+    lines = [r.getMessage() for r in caplog.records if r.name == "trainers.progress"]
+    assert [line.split(": ", 1)[1].split(" (")[0] for line in lines] == [f"batch {i}/4" for i in (1, 2, 3, 4)]
+    assert lines[0].startswith("evaluation (none): ") and "(25 %)" in lines[0]
+    assert lines[-1].endswith("~0.0 min left in the run")
+    caplog.clear()
+    with caplog.at_level("INFO", logger="trainers.progress"):  # a long interval: only the last batch
+        evaluate_attacks(ConstantVelocity(), batches, {"none": NoAttack()}, 5, progress_interval_s=3600)
+    lines = [r.getMessage() for r in caplog.records if r.name == "trainers.progress"]
+    assert len(lines) == 1 and "batch 4/4" in lines[0]

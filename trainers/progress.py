@@ -19,6 +19,38 @@ import lightning as L
 log = logging.getLogger(__name__)
 
 
+def batches_done(done: int, total: int | None, elapsed: float, whole: str) -> str:
+    """'batch 120/319 (38 %), 7.5 min, ~12.4 min left in <whole>': `done` batches took `elapsed`
+    seconds, and the rest is assumed to go at the same pace (no total: no ETA)."""
+    if total is None or total <= 0:
+        return f"batch {done}, {elapsed / 60:.1f} min"
+    left = elapsed / done * (total - done)
+    return (
+        f"batch {done}/{total} ({100 * done / total:.0f} %), {elapsed / 60:.1f} min, "
+        f"~{left / 60:.1f} min left in {whole}"
+    )
+
+
+class LogLines:
+    """The evaluation's counterpart of LogProgress: `advance()` after every batch logs a progress line
+    at most every `interval_s` seconds, and the last batch always."""
+
+    def __init__(self, description: str, total: int | None, interval_s: float) -> None:
+        if interval_s < 0:
+            raise ValueError(f"eval.progress_interval_s must be >= 0, got {interval_s}")
+        self.description, self.total, self.interval_s = description, total, interval_s
+        self.done = 0
+        self._start = self._last_log = time.monotonic()
+
+    def advance(self) -> None:
+        self.done += 1
+        now = time.monotonic()
+        if now - self._last_log < self.interval_s and self.done != self.total:
+            return
+        self._last_log = now
+        log.info(f"{self.description}: {batches_done(self.done, self.total, now - self._start, 'the run')}")
+
+
 class LogProgress(L.Callback):
     """Log the epoch's batch count, elapsed time, an ETA and the last train/loss every `interval_s`
     seconds and at each epoch's end. It stays quiet when stderr is a terminal, where the progress bar
@@ -55,13 +87,8 @@ class LogProgress(L.Callback):
     def line(trainer: L.Trainer, done: int, elapsed: float, outputs: Any) -> str:
         """`done` batches of the epoch took `elapsed` seconds; the ETA assumes the same pace."""
         total = trainer.num_training_batches
-        text = f"epoch {trainer.current_epoch + 1}/{trainer.max_epochs}: batch {done}"
-        if isinstance(total, int) and total > 0:
-            left = elapsed / done * (total - done)
-            text += f"/{total} ({100 * done / total:.0f} %), {elapsed / 60:.1f} min"
-            text += f", ~{left / 60:.1f} min left in the epoch"
-        else:  # an iterable without a length
-            text += f", {elapsed / 60:.1f} min"
+        text = f"epoch {trainer.current_epoch + 1}/{trainer.max_epochs}: "
+        text += batches_done(done, total if isinstance(total, int) else None, elapsed, "the epoch")
         loss = outputs.get("loss") if isinstance(outputs, dict) else outputs
         if loss is not None and hasattr(loss, "item"):
             text += f", train/loss {float(loss.item()):.3f}"

@@ -47,6 +47,7 @@ from __future__ import annotations
 import contextlib
 import math
 import re
+import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
@@ -67,6 +68,7 @@ from planning.cost import PREDICTIVE_COLLISION_WEIGHT, agent_weights, aggregated
 from planning.ego import select_ego
 from trainers.metrics import PlanningAwareMetrics, TrajectoryMetrics, per_agent_errors, per_agent_offroad
 from trainers.plotting import plot_scenes
+from trainers.progress import LogLines
 
 Attack = Callable[[nn.Module, SceneBatch], AttackResult]
 # derived-seed purpose of the scored predictions (trainers.regimes uses 1-6, 9, 10; advdo.adaptive 7, 8)
@@ -153,6 +155,7 @@ def evaluate_attacks(
     tb_logger=None,
     progress: bool = True,
     *,
+    progress_interval_s: float = 300.0,
     seed: int = 0,
     figure_scenes: int = 4,
     bounds: PhysicalBounds | None = None,
@@ -199,7 +202,8 @@ def evaluate_attacks(
         total = max_batches if total is None else min(total, max_batches)
     # batches outer, attacks inner: each batch is loaded once, its benign predictions are made once per
     # window layout, and the attacks' adversary fits of that batch are shared (`advdo.scenes`)
-    with _eval_mode(predictor), _bar(progress, ", ".join(attacks), total) as advance:
+    bar = _bar(progress, ", ".join(attacks), total, progress_interval_s)
+    with _eval_mode(predictor), bar as advance:
         for i, batch in enumerate(dataloader):
             if total is not None and i >= total:
                 break
@@ -296,9 +300,16 @@ def _eval_mode(module: nn.Module) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _bar(enabled: bool, description: str, total: int | None) -> Iterator[Callable[[], None]]:
+def _bar(
+    enabled: bool, description: str, total: int | None, interval_s: float = 300.0
+) -> Iterator[Callable[[], None]]:
+    """A callable to advance after every batch: a Rich bar on a terminal; log lines every `interval_s`
+    seconds otherwise (nohup, a scheduler, the grid's job.log), where a bar draws nothing useful."""
     if not enabled:
         yield lambda: None
+        return
+    if not sys.stderr.isatty():
+        yield LogLines(f"evaluation ({description})", total, interval_s).advance
         return
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns) as bar:
