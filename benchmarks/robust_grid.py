@@ -442,7 +442,14 @@ def table(root: Path, victim: str, replicates: int = bootstrap.DEFAULT_REPLICATE
     (root / victim / "table.json").write_text(json.dumps(out, indent=2))
     (root / victim / "table.md").write_text(markdown(out))
     tradeoff_plot(out, root / victim / "tradeoff.png")
+    for attack in sorted({a for c in cells.values() for a in c if a.startswith("adaptive")}):
+        tradeoff_plot(out, root / victim / adaptive_plot_name(attack), attacked=attack)  # the goal's attack
     return out
+
+
+def adaptive_plot_name(attack: str) -> str:
+    """tradeoff_adaptive_30.png for adaptive@30: the trade-off under the attack the goal is judged by."""
+    return f"tradeoff_{attack.replace('@', '_')}.png"
 
 
 def benign_of(rows: dict[str, list[dict]], row: str, jobs: list[dict] | None = None) -> list[dict]:
@@ -573,14 +580,9 @@ def tradeoff_plot(out: dict, path: Path, attacked: str = "opt_init", metric: str
         )
 
     for number, (row, cell) in enumerate(rows.items(), start=1):
-        seeds = len(cell["none"]["seeds"])
-        bars(
-            ax,
-            row,
-            cell["none"][metric],
-            cell[attacked][metric],
-            label=f"{number}: {row} ({seeds} seed{'s' * (seeds > 1)})",
-        )
+        clean, hit = len(cell["none"]["seeds"]), len(cell[attacked]["seeds"])
+        seeds = f"{hit} seed{'s' * (hit > 1)}" + (f"; clean: {clean}" if clean != hit else "")
+        bars(ax, row, cell["none"][metric], cell[attacked][metric], label=f"{number}: {row} ({seeds})")
         goal_cell = out.get("goal", {}).get(row, {})
         if "clean_cost" in goal_cell and f"gain_removed/{attacked}" in goal_cell:
             bars(paired, row, goal_cell["clean_cost"], goal_cell[f"gain_removed/{attacked}"], scale=100.0)

@@ -503,6 +503,8 @@ def test_grid_goal_is_the_share_of_benigns_attack_gain_removed_and_the_clean_cos
     assert goal["gain_removed/adaptive@30"]["value"] == pytest.approx(0.4)
     text = (tmp_path / victim / "table.md").read_text()
     assert "| rob_ours | +10.0 % [" in text and "| rob_ours | 1 | adaptive@30 |" in text
+    # the goal is judged under the adaptive attack: its trade-off plot is drawn beside Opt-init's
+    assert (tmp_path / victim / "tradeoff_adaptive_30.png").stat().st_size > 1000
     # a second Benign seed (clean 3) and a defended row of seed 1 only: that row is compared with the
     # weights it wraps (Benign seed 1), not with the mean over Benign's seeds
     for row, error in (("benign", 3.0), ("benign+trajectory_smoothing", 3.3)):
