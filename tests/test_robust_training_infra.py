@@ -200,6 +200,7 @@ def test_gain_removed_is_the_share_of_the_attack_gain():
         "rob_ours_sparse_fast",
         "rob_ours_tuned_x3",
         "rob_search_tuned",
+        "rob_search_half",
     ],
 )
 def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_regime(row):
@@ -219,10 +220,11 @@ def test_victim_and_row_compose_into_the_victims_model_and_data_with_the_rows_re
         assert (cfg.regime.augmenter is not None) == (row == "rob_ours_aug")  # aug: the only difference
         steps = (0.3, 0.03) if row == "rob_ours_tuned_x3" else (0.1, 0.01)  # x3: the training attack's
         assert (cfg.attack.acc_step, cfg.attack.curvature_step) == pytest.approx(steps)
-    elif row == "rob_search_tuned":  # Rob-search's attack with Rob-ours' swept weight
-        tuned = compose_config("train", ["victim=trajectron_nuscenes_map", "experiment=rob_ours_tuned"])
+    elif row.startswith("rob_search_"):  # Rob-search's attack with Rob-ours' swept weight / RobustTraj's
+        weight = "rob_ours_tuned" if row == "rob_search_tuned" else "robusttraj"
+        other = compose_config("train", ["victim=trajectron_nuscenes_map", f"experiment={weight}"])
         search = compose_config("train", ["victim=trajectron_nuscenes_map", "experiment=rob_search"])
-        assert cfg.regime.clean_weight == pytest.approx(tuned.regime.clean_weight)
+        assert cfg.regime.clean_weight == pytest.approx(other.regime.clean_weight)
         assert cfg.attack == search.attack and cfg.attack._target_ == "advdo.search.Search"
     elif row != "robusttraj":
         assert cfg.get("regime").get("clean_weight", 0.0) == 0.0
