@@ -43,6 +43,7 @@ RELEASES = {
     "trajectron_nuscenes_map_rob_search": "models.trajectron.Trajectron",  # Table C's Rob-search, seed 0
     "trajectron_nuscenes_map_rob_ours_aug": "models.trajectron.Trajectron",  # Rob-ours + aug, seed 0
     "trajectron_nuscenes_map_robusttraj": "models.trajectron.Trajectron",  # RobustTraj-style, seed 0
+    "trajectron_nuscenes_map_rob_search_tuned": "models.trajectron.Trajectron",  # Rob-search, w = 0.79
     "lstm_nuscenes": "models.lstm.LSTMPredictor",
 }
 # ETH/UCY releases: name -> (model class, the fold whose test scene they never saw in training)
