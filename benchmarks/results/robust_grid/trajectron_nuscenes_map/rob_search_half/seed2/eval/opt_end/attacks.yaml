@@ -1,0 +1,22 @@
+opt_end:
+  _target_: advdo.advdo.AdvDO
+  mode: opt_end
+  steps: 30
+  acc_step: 0.1
+  curvature_step: 0.01
+  alpha: 0.3
+  beta: 0.1
+  eps: 1.0
+  behaviour: tube
+  dyn_terms: []
+  gamma: 1.0
+  target: all
+  kind: ade
+  agent: closest
+  min_speed: 1.0
+  num_frames: 1
+  num_samples: 5
+  factor: 5
+  bounds: {}
+  iterate: best
+  seed: 0
