@@ -180,7 +180,7 @@ def evaluate(cfg: DictConfig) -> dict[str, dict[str, Any]]:
             figure_dir=output_dir / "figures",
             tb_logger=tb,
             progress=cfg.eval.progress,
-            progress_interval_s=cfg.eval.get("progress_interval_s", 300.0),
+            progress_interval_s=cfg.eval.progress_interval_s,
             seed=cfg.get("seed") or 0,
             figure_scenes=cfg.eval.figure_scenes,
             bounds=PhysicalBounds(**cfg.eval.bounds),

@@ -17,9 +17,10 @@ import json
 from pathlib import Path
 
 from benchmarks.report import emit_json
+from trainers.regimes import ATTACKED_CLEAN as CLEAN_NAME
 
 # the clean metrics of the attacked validation batches (trainers.module), not an attack
-ATTACKED_CLEAN = "val_adv/clean/minADE_5"
+ATTACKED_CLEAN = f"val_adv/{CLEAN_NAME}/minADE_5"
 
 
 def trials(sweep: Path, param: str, metric: str) -> list[dict]:

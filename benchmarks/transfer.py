@@ -128,7 +128,7 @@ def transfer(cfg: DictConfig, ckpts: list[str], attack_name: str, sources: list[
                 k,
                 max_batches=cfg.eval.max_batches,
                 progress=cfg.eval.progress,
-                progress_interval_s=cfg.eval.get("progress_interval_s", 300.0),
+                progress_interval_s=cfg.eval.progress_interval_s,
                 seed=seed,
                 bounds=PhysicalBounds(**cfg.eval.bounds),  # as eval.py: the same violation rate
                 realism=cfg.eval.realism,

@@ -42,11 +42,9 @@ from models.checkpoint import (
 )
 from trainers.metrics import TrajectoryMetrics
 from trainers.plotting import plot_scenes
-from trainers.regimes import EVAL, EVAL_CLEAN, NOISE, ROTATE, Benign, Regime, derive_seed
+from trainers.regimes import ATTACKED_CLEAN, EVAL, EVAL_CLEAN, NOISE, ROTATE, Benign, Regime, derive_seed
 
 STAGES = ("val", "test")
-# the name under which the clean metrics of the attacked batches are logged: val_adv/clean/minADE_5, ...
-CLEAN = "clean"
 # per-scene attack diagnostics averaged over the attacked scenes ("attacked": over all scenes)
 DIAGNOSTICS = (
     "attacked",
@@ -170,7 +168,7 @@ class TrajectoryModule(L.LightningModule):
         clean_metrics = self.attacked_clean_metrics[stage]
         if clean_metrics.update_called:
             clean = clean_metrics.compute()
-            self.log_dict({f"{stage}_adv/{CLEAN}/{k}": v for k, v in clean.items()})
+            self.log_dict({f"{stage}_adv/{ATTACKED_CLEAN}/{k}": v for k, v in clean.items()})
         clean_metrics.reset()
         for name in self.regime.val_attacks:
             metrics = self.adv_metrics[stage][name]

@@ -19,6 +19,11 @@ import lightning as L
 log = logging.getLogger(__name__)
 
 
+def without_terminal() -> bool:
+    """True under nohup, a scheduler or a log file: a progress bar would draw nothing useful there."""
+    return not sys.stderr.isatty()
+
+
 def batches_done(done: int, total: int | None, elapsed: float, whole: str) -> str:
     """'batch 120/319 (38 %), 7.5 min, ~12.4 min left in <whole>': `done` batches took `elapsed`
     seconds, and the rest is assumed to go at the same pace (no total: no ETA)."""
@@ -64,7 +69,7 @@ class LogProgress(L.Callback):
 
     @property
     def active(self) -> bool:
-        return not sys.stderr.isatty()
+        return without_terminal()
 
     def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         self._epoch_start = self._last_log = time.monotonic()

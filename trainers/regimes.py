@@ -54,6 +54,9 @@ StepKey = tuple[int, int, int]  # (epoch, batch index, global rank)
 # checkpoint selection (val/selection_minADE_K): clean val/minADE_K, or val/robust_minADE_K = (clean +
 # worst attacked minADE_K over the validation attacks) / 2, both on the attacked batches
 SELECTIONS = ("clean", "robust")
+# the name under which the clean metrics of the attacked batches are logged (val_adv/clean/minADE_5, ...),
+# so no validation attack may take it
+ATTACKED_CLEAN = "clean"
 # purposes of derived seeds
 NOISE, FRACTION, AUGMENT, EVAL, ATTACK, EVAL_CLEAN, CONSISTENCY, ROTATE = 1, 2, 3, 4, 5, 6, 9, 10
 
@@ -98,10 +101,10 @@ class Regime:
         seed: int = 0,
         selection: str = "clean",
     ) -> None:
-        if "clean" in (val_attacks or {}):
+        if ATTACKED_CLEAN in (val_attacks or {}):
             raise ValueError(
-                "regime.val_attacks: the name 'clean' is taken by the clean metrics of the attacked "
-                "batches (val_adv/clean/...); give the attack another name"
+                f"regime.val_attacks: the name '{ATTACKED_CLEAN}' is taken by the clean metrics of the "
+                f"attacked batches (val_adv/{ATTACKED_CLEAN}/...); give the attack another name"
             )
         self.val_attacks = {  # `none` has no steps
             name: with_steps(a, val_attack_steps, "regime.val_attack_steps") if hasattr(a, "steps") else a

@@ -47,7 +47,6 @@ from __future__ import annotations
 import contextlib
 import math
 import re
-import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
@@ -68,7 +67,7 @@ from planning.cost import PREDICTIVE_COLLISION_WEIGHT, agent_weights, aggregated
 from planning.ego import select_ego
 from trainers.metrics import PlanningAwareMetrics, TrajectoryMetrics, per_agent_errors, per_agent_offroad
 from trainers.plotting import plot_scenes
-from trainers.progress import LogLines
+from trainers.progress import LogLines, without_terminal
 
 Attack = Callable[[nn.Module, SceneBatch], AttackResult]
 # derived-seed purpose of the scored predictions (trainers.regimes uses 1-6, 9, 10; advdo.adaptive 7, 8)
@@ -301,14 +300,14 @@ def _eval_mode(module: nn.Module) -> Iterator[None]:
 
 @contextlib.contextmanager
 def _bar(
-    enabled: bool, description: str, total: int | None, interval_s: float = 300.0
+    enabled: bool, description: str, total: int | None, interval_s: float
 ) -> Iterator[Callable[[], None]]:
     """A callable to advance after every batch: a Rich bar on a terminal; log lines every `interval_s`
     seconds otherwise (nohup, a scheduler, the grid's job.log), where a bar draws nothing useful."""
     if not enabled:
         yield lambda: None
         return
-    if not sys.stderr.isatty():
+    if without_terminal():
         yield LogLines(f"evaluation ({description})", total, interval_s).advance
         return
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
